@@ -81,7 +81,15 @@ def test_simulate_fit_inspect_correct_in_process(tmp_path):
                                  "--out", str(out), "--format", "tif16"])
     assert result.exit_code == 0, result.output
     assert len(list(out.glob("*.tif"))) == 6
-    refused = runner.invoke(app, ["-q", "correct", str(survey), "--model", str(model),
+    before = {p: p.stat().st_mtime_ns for p in out.glob("*.tif")}
+    again = runner.invoke(app, ["-q", "correct", str(survey), "--model", str(model),
+                                "--out", str(out), "--format", "tif16"])
+    assert again.exit_code == 0, again.output  # the same job: kept, nothing redone
+    assert {p: p.stat().st_mtime_ns for p in out.glob("*.tif")} == before
+    other = tmp_path / "g.npz"
+    assert runner.invoke(app, ["-q", "fit", str(survey), "--out", str(other), "--mode",
+                               "greyworld"]).exit_code == 0
+    refused = runner.invoke(app, ["-q", "correct", str(survey), "--model", str(other),
                                   "--out", str(out), "--format", "tif16"])
     assert refused.exit_code == 1 and "--overwrite" in refused.output
 
@@ -141,12 +149,37 @@ def test_bad_survey_is_one_line_and_writes_nothing(tmp_path, breaks):
     root = _survey(tmp_path / "survey")
     expected = breaks(root)
     before = sorted(p.relative_to(root) for p in root.rglob("*"))
-    for args in (["fit", str(root)], ["check", str(root)]):
+    # --strict: an unreadable image is an error, not a skipped image
+    for args in (["fit", str(root), "--strict"], ["check", str(root)]):
         result = runner.invoke(app, ["-q", *args])
         assert result.exit_code == 1, result.output
         lines = result.output.strip().splitlines()
         assert len(lines) == 1 and expected in lines[0], result.output
     assert sorted(p.relative_to(root) for p in root.rglob("*")) == before
+
+
+def test_an_unreadable_image_is_skipped_with_a_warning_unless_strict(tmp_path):
+    root = _survey(tmp_path / "survey")
+    expected = _truncate(root)
+    result = runner.invoke(app, ["fit", str(root), "--mode", "pixel"])
+    assert result.exit_code == 0, result.output
+    assert "skipped an unreadable file" in result.output and "s1.png" in result.output
+    shown = runner.invoke(app, ["inspect", str(root / "seacolour" / "model.npz")])
+    assert "1 used for the statistics" in shown.output
+    assert f"skipped (unreadable): {root / 'images' / 's1.png'}" in shown.output
+    out = tmp_path / "out"
+    result = runner.invoke(app, ["-q", "correct", str(root), "--model",
+                                 str(root / "seacolour" / "model.npz"), "--out", str(out),
+                                 "--strict"])
+    assert result.exit_code == 1 and expected in result.output
+    assert not (out / "s1.png").exists()
+    # Mended, the same command resumes the stopped job (s0 may be done already).
+    write_image(root / "images" / "s1.png", np.full((6, 8, 3), 0.25))
+    result = runner.invoke(app, ["-q", "correct", str(root), "--model",
+                                 str(root / "seacolour" / "model.npz"), "--out", str(out),
+                                 "--strict"])
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in out.glob("*.png")) == ["s0.png", "s1.png"]
 
 
 def test_ranges_from_the_simulated_model_and_mesh(sim_survey, tmp_path):
@@ -161,8 +194,10 @@ def test_ranges_from_the_simulated_model_and_mesh(sim_survey, tmp_path):
     assert "24 range maps written (mesh, engine raster), in metres" in result.output
     truth = read_range(sim_survey.truth / "ranges" / "img_0005.tif")
     np.testing.assert_allclose(read_range(root / "ranges" / "img_0005.tif"), truth, rtol=1e-4)
-    again = runner.invoke(app, ["ranges", str(root)])
-    assert again.exit_code == 1 and "--overwrite" in again.output
+    again = runner.invoke(app, ["ranges", str(root)])  # the same job: nothing left to do
+    assert again.exit_code == 0, again.output
+    other = runner.invoke(app, ["ranges", str(root), "--method", "points"])
+    assert other.exit_code == 1 and "not made by this same job" in other.output
     points = runner.invoke(app, ["-q", "ranges", str(root), "--method", "points",
                                  "--overwrite", "--scale", "2"])
     assert points.exit_code == 0, points.output

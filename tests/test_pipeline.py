@@ -1,6 +1,7 @@
 """The fit / correct / run stages on simulated surveys with known ground truth."""
 
 import hashlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ def survey(sim_survey, tmp_path_factory):
 
 def test_fit_then_correct_greyworld_hits_the_target(survey, tmp_path):
     model = fit_survey(survey, mode="greyworld", out=tmp_path / "m.npz", sample=None)
-    written = correct_survey(survey, model, tmp_path / "out")
+    written = correct_survey(survey, model, tmp_path / "out").written
     assert [p.stem for p in written] == [i.stem for i in discover_survey(survey).items]
     pixels = np.concatenate([read_image(p).reshape(-1, 3) for p in written])
     # Eq. 13-14 over the whole survey: mean 0.5 and std 0.16 per channel (up to clipping)
@@ -37,13 +38,22 @@ def test_inputs_untouched_and_outputs_refused_without_overwrite(survey, tmp_path
     with pytest.raises(ValueError, match="m.npz exists; pass overwrite=True"):
         fit_survey(survey, mode="pixel", out=tmp_path / "m.npz")
     correct_survey(survey, model, tmp_path / "out", fmt="jpg8")
-    with pytest.raises(ValueError, match=r"\.jpg exists \(24 outputs"):
-        correct_survey(survey, model, tmp_path / "out", fmt="jpg8")
-    correct_survey(survey, model, tmp_path / "out", fmt="jpg8", overwrite=True)
+    first = {p: p.stat().st_mtime_ns for p in (tmp_path / "out").glob("*.jpg")}
+    # The same job again keeps what is there (a resume with nothing left to do) ...
+    again = correct_survey(survey, model, tmp_path / "out", fmt="jpg8")
+    assert {p: p.stat().st_mtime_ns for p in again.written} == first
+    # ... but another job's outputs are never replaced without overwrite.
+    other = fit_survey(survey, mode="greyworld", out=tmp_path / "g.npz")
+    with pytest.raises(ValueError, match=r"\.jpg exists \(24 outputs would be replaced\) "
+                                         "and was not made by this same job"):
+        correct_survey(survey, other, tmp_path / "out", fmt="jpg8")
+    correct_survey(survey, other, tmp_path / "out", fmt="jpg8", overwrite=True)
     with pytest.raises(ValueError, match="refusing to write corrected images into an input"):
         correct_survey(survey, model, survey / "images", overwrite=True)
     assert _digest(survey) == before
-    assert sorted(p.suffix for p in (tmp_path / "out").iterdir()) == [".jpg"] * 24
+    names = sorted(p.name for p in (tmp_path / "out").iterdir())
+    assert names[0] == ".seacolour-correct.json"  # the job journal, nothing else
+    assert [Path(n).suffix for n in names[1:]] == [".jpg"] * 24
 
 
 def test_default_model_location_and_survey_description(survey, tmp_path):
@@ -122,5 +132,5 @@ def test_run_writes_images_model_and_metrics(acceptance_run):
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics) == {"raw", "greyworld", "pixel", "attenuation"}
     assert load_model(acceptance_run.model).mode == "attenuation"
-    for image in acceptance_run.images.iterdir():
+    for image in acceptance_run.images.glob("*.png"):
         assert np.isfinite(read_image(image)).all()

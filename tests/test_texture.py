@@ -106,7 +106,7 @@ def test_vertex_colours_of_a_textured_plane_equal_its_albedo(plane):
     colours = vertex_colours(plane.vertices, plane.faces, plane.views,
                              plane.loader(plane.albedo), progress=lambda d, t: calls.append(d))
     assert isinstance(colours, SurfaceColours) and len(colours) == len(plane.vertices)
-    assert calls == [1, 2, 3, 4, 5] and colours.images == 5
+    assert calls[-1] == 5 and colours.images == 5  # progress in views, per chunk of views
     seen = colours.views > 0
     assert 50 < seen.sum() < len(seen)  # the plane's rim is outside every view
     # Exact up to 16-bit quantisation, and the perspective of the oblique view.
@@ -299,7 +299,7 @@ def test_ply_model_of_a_simulated_survey(sim_survey, tmp_path):
     result = texture_model(sim_survey.survey, sim_survey.survey / "images", out,
                            progress=lambda d, t: calls.append((d, t)))
     assert result.kind == "vertex" and result.files == (out,) and result.images == 24
-    assert calls[-1] == (24, 24) and len(calls) == 24
+    assert calls[-1] == (24, 24) and len(calls) == 2  # chunks of 16 views
     vertices, faces = read_mesh(sim_survey.survey / "mesh.ply")
     mesh = trimesh.load(out, process=False)
     assert len(mesh.vertices) == len(vertices) == result.points

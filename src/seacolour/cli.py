@@ -142,6 +142,14 @@ def staged_progress() -> Iterator[Callable[[str], Callable[[int, int], None]]]:
 
 
 # Options shared by every command that reads survey images.
+Workers = Annotated[int | None, typer.Option(min=1, help="Local workers for per-image work "
+                                             "(default: the cores, at most 4).")]
+SchedulerOpt = Annotated[str, typer.Option(
+    "--scheduler", help="Where per-image work runs: local (a thread pool sized to the "
+                        "machine), synchronous, threads, processes, or tcp://HOST:PORT of a "
+                        "Dask distributed scheduler. Results are identical on all of them.")]
+Strict = Annotated[bool, typer.Option(help="Stop at an unreadable image or range map "
+                                           "instead of skipping it with a warning.")]
 BitDepth = Annotated[int | None, typer.Option(
     "--bit-depth", min=8, max=16,
     help="Significant bits of 16-bit images (e.g. 12 for right-aligned 12-bit data).")]
@@ -328,7 +336,8 @@ def ranges(
                       ] = "raster",
     scale: Annotated[float | None, typer.Option(help="Metres per model unit; declares the "
                                                 "ranges metric.")] = None,
-    workers: Annotated[int, typer.Option(min=1, help="Threads over images.")] = 2,
+    scheduler: SchedulerOpt = "local",
+    workers: Workers = None,
     overwrite: Overwrite = False,
 ) -> None:
     """Range maps (Euclidean, per pixel of the images as stored) from an SfM model."""
@@ -343,8 +352,9 @@ def ranges(
         mesh = made.path
     with progress_bar("ranges") as bar:
         result = compute_ranges(survey, sfm=sfm, mesh=mesh, metashape=metashape,
-                                method=method, scale=scale, workers=workers,
-                                overwrite=overwrite, engine=engine, progress=bar)
+                                method=method, scale=scale, scheduler=scheduler,
+                                workers=workers, overwrite=overwrite, engine=engine,
+                                progress=bar)
     _report_ranges(result)
 
 
@@ -377,7 +387,8 @@ def sfm_command(
                                       "none.")] = "heightfield",
     make_ranges: Annotated[bool, typer.Option("--ranges/--no-ranges",
                                               help="Then compute the range maps.")] = True,
-    workers: Annotated[int, typer.Option(min=1, help="Threads for the range maps.")] = 2,
+    scheduler: SchedulerOpt = "local",
+    workers: Workers = None,
     overwrite: Overwrite = False,
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
@@ -418,16 +429,16 @@ def sfm_command(
                     + (" ..." if len(result.unregistered) > 10 else ""))
     if make_ranges:
         with progress_bar("ranges") as bar:
-            ranged = compute_ranges(survey, workers=workers, overwrite=overwrite,
-                                    progress=bar)
+            ranged = compute_ranges(survey, scheduler=scheduler, workers=workers,
+                                    overwrite=overwrite, progress=bar)
         _report_ranges(ranged)
 
 
 Mode = Annotated[str, typer.Option(
     help="greyworld: per channel (Eq. 8-14); pixel: per pixel (Eq. 15-17); attenuation: per "
          "pixel and range (Eq. 18-22).")]
-TargetMean = Annotated[float, typer.Option("--target-mean", help="Desired mean of every "
-                                           "channel.")]
+TargetMean = Annotated[float, typer.Option("--target-mean", min=0.0, max=1.0,
+                                           help="Desired mean of every channel.")]
 TargetStd = Annotated[float, typer.Option("--target-std", help="Desired standard deviation "
                                           "of every channel.")]
 Bins = Annotated[int, typer.Option(min=1, help="Range bins of the attenuation statistics.")]
@@ -435,8 +446,6 @@ Grid = Annotated[int, typer.Option(min=1, help="Pixel stride of the attenuation 
                                    "parameter maps are interpolated back to full resolution.")]
 Sample = Annotated[int, typer.Option(min=0, help="Statistics from a seeded random subsample "
                                      "of at most this many images (0: all images).")]
-Workers = Annotated[int | None, typer.Option(min=1, help="Threads for per-image work "
-                                             "(default: the cores, at most 4).")]
 Format = Annotated[str, typer.Option("--format", help="png16, tif16 or jpg8.")]
 Overwrite = Annotated[bool, typer.Option(help="Replace existing outputs.")]
 
@@ -454,7 +463,9 @@ def fit(
     grid: Grid = 4,
     sample: Sample = 200,
     seed: Annotated[int, typer.Option(help="Seed of the image subsample.")] = 0,
+    scheduler: SchedulerOpt = "local",
     workers: Workers = None,
+    strict: Strict = False,
     overwrite: Overwrite = False,
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
@@ -467,7 +478,8 @@ def fit(
         path = fit_survey(survey, mode=mode, out=out, target_mean=target_mean,
                           target_std=target_std, bins=bins, grid=grid, sample=sample or None,
                           seed=seed, options=image_options(bit_depth, bayer, srgb),
-                          workers=workers, overwrite=overwrite, progress=bar)
+                          scheduler=scheduler, workers=workers, strict=strict,
+                          overwrite=overwrite, progress=bar)
     log.info("model written to %s (inspect it with `seacolour inspect %s`)", path, path)
 
 
@@ -478,20 +490,28 @@ def correct(
     model: Annotated[Path, typer.Option(help="Model file from `seacolour fit`.")],
     out: Annotated[Path, typer.Option(help="Folder for the corrected images.")],
     fmt: Format = "png16",
+    scheduler: SchedulerOpt = "local",
     workers: Workers = None,
+    strict: Strict = False,
     overwrite: Overwrite = False,
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
     srgb: Srgb = False,
 ) -> None:
-    """Correct every survey image with a model; one output per input stem."""
+    """Correct every survey image with a model; one output per input stem.
+
+    Rerun with the same arguments after an interruption, it keeps the images already
+    written and makes the rest.
+    """
     from seacolour.pipeline import correct_survey
 
     with progress_bar("correct") as bar:
-        written = correct_survey(survey, model, out, fmt=fmt, overwrite=overwrite,
-                                 options=image_options(bit_depth, bayer, srgb),
-                                 workers=workers, progress=bar)
-    log.info("%d corrected images written to %s", len(written), out)
+        result = correct_survey(survey, model, out, fmt=fmt, overwrite=overwrite,
+                                options=image_options(bit_depth, bayer, srgb),
+                                scheduler=scheduler, workers=workers, strict=strict,
+                                progress=bar)
+    log.info("%d corrected images in %s%s", len(result.written), out,
+             f" ({len(result.skipped)} unreadable images skipped)" if result.skipped else "")
 
 
 @app.command()
@@ -515,7 +535,9 @@ def run(
     grid: Grid = 4,
     sample: Sample = 200,
     seed: Annotated[int, typer.Option(help="Seed of the image and point subsamples.")] = 0,
+    scheduler: SchedulerOpt = "local",
     workers: Workers = None,
+    strict: Strict = False,
     overwrite: Overwrite = False,
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
@@ -529,7 +551,8 @@ def run(
                             target_mean=target_mean, target_std=target_std, bins=bins,
                             grid=grid, sample=sample or None, seed=seed, truth=truth,
                             report=make_report, command=shlex.join(["seacolour", *sys.argv[1:]]),
-                            options=image_options(bit_depth, bayer, srgb), workers=workers,
+                            options=image_options(bit_depth, bayer, srgb),
+                            scheduler=scheduler, workers=workers, strict=strict,
                             overwrite=overwrite, progress=stage)
     if result.metrics:
         _print_metrics(result.metrics)
@@ -555,6 +578,8 @@ def texture(
                     ] = None,
     max_views: Annotated[int, typer.Option("--max-views", min=1,
                                            help="Best views kept per surface point.")] = 8,
+    scheduler: SchedulerOpt = "local",
+    workers: Workers = None,
     overwrite: Overwrite = False,
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
@@ -566,7 +591,7 @@ def texture(
     with progress_bar("texture") as bar:
         result = texture_model(survey, images, out, mesh=mesh, max_views=max_views,
                                options=image_options(bit_depth, bayer, srgb), progress=bar,
-                               overwrite=overwrite)
+                               scheduler=scheduler, workers=workers, overwrite=overwrite)
     if result.unseen:
         log.warning("%d of %d surface points are seen by no image (coloured black)",
                     result.unseen, result.points)
@@ -664,6 +689,8 @@ def inspect(
     if survey:
         lines.append(f"survey: {survey.get('root')} ({survey.get('images')} images, "
                      f"{survey.get('images_used')} used for the statistics)")
+        for message in survey.get("skipped") or []:
+            lines.append(f"  skipped (unreadable): {message}")
     lines.append("parameters per channel (min / median / max):")
     for name, per_channel in summary["parameters"].items():
         cells = []

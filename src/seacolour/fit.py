@@ -24,12 +24,15 @@ which is all the correction of Eq. 18-20 needs.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit, prange
 
 from seacolour.stats import SurveyStats, global_moments, pixel_moments
+
+Mapper = Callable[[Callable, Sequence], Sequence]
 
 __all__ = [
     "REASONS",
@@ -344,8 +347,7 @@ def _brent(lo, x0, hi, w, d, v, y, nk, sw, ybar, cyy, c_lo, c_hi, xbuf, fx0):
 
 # error_model='numpy': a division by zero gives inf/nan, which the checks below catch,
 # instead of raising inside the parallel loop.
-@njit(cache=True, parallel=True, error_model="numpy")
-def _fit_kernel(moments, b_lo, b_hi, c_lo, c_hi, n_search, min_count, min_bins, min_spread,
+def _fit_cells(moments, b_lo, b_hi, c_lo, c_hi, n_search, min_count, min_bins, min_spread,
                 min_r2, out_a, out_b, out_c, out_sr, out_r2, out_reason):
     n_cells, nb, _ = moments.shape
     n_chunks = min(n_cells, 1024)
@@ -468,6 +470,23 @@ def _fit_kernel(moments, b_lo, b_hi, c_lo, c_hi, n_search, min_count, min_bins, 
                 out_r2[i, ch] = r2
 
 
+# One kernel, two compilations: the parallel one for a whole fit in this process, the
+# serial one (GIL released) for bands of rows run by a scheduler's own threads or processes,
+# since numba's default threading layer must not be entered from several threads at once.
+# Each cell is fitted by the same operations in both, so the results are identical.
+_fit_kernel = njit(cache=True, parallel=True, error_model="numpy")(_fit_cells)
+_fit_kernel_serial = njit(cache=True, nogil=True, error_model="numpy")(_fit_cells)
+
+
+def _fit_rows(job: tuple) -> tuple[np.ndarray, ...]:
+    """Fit a band of cells: ``job = (moments (n, nb, 9), *kernel options)``."""
+    moments, *options = job
+    shape = (moments.shape[0], 3)
+    out = [np.zeros(shape) for _ in range(5)] + [np.zeros(shape, np.uint8)]
+    _fit_kernel_serial(moments, *options, *out)
+    return tuple(out)
+
+
 def _cell_moments(stats: SurveyStats) -> tuple[np.ndarray, np.ndarray]:
     """Pooled mean and std of each grid cell's pixels over all images (any range)."""
     s = stats.grid
@@ -491,7 +510,8 @@ def _cell_moments(stats: SurveyStats) -> tuple[np.ndarray, np.ndarray]:
 def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0, 5.0),
                     c_bounds: tuple[float, float] = (-1.0, 1.0), min_count: int = 30,
                     min_bins: int = 4, min_spread: float = 0.25, min_r2: float = 0.5,
-                    search_points: int = 16) -> AttenuationFit:
+                    search_points: int = 16, mapper: Mapper | None = None,
+                    row_chunk: int = 16) -> AttenuationFit:
     r"""Fit the attenuation model of Eq. 21-22 per grid cell and channel.
 
     For each cell and channel, the model :math:`\mu_x(d) = a^* e^{-b d} + c` (Eq. 21) is
@@ -556,6 +576,13 @@ def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0,
         Least R^2 of a fit whose b or c ends on a bound.
     search_points : int, optional
         Values of b in the coarse search (>= 3).
+    mapper : callable, optional
+        ``mapper(func, jobs)`` returning ``[func(job) for job in jobs]`` in order, e.g. a
+        :meth:`seacolour.scheduler.Scheduler.map`: the cells are then fitted in bands of
+        ``row_chunk`` cell rows, one job each. By default one parallel kernel fits them all
+        here. Each cell's result is the same either way.
+    row_chunk : int, optional
+        Cell rows per job with a ``mapper``.
 
     Returns
     -------
@@ -592,9 +619,22 @@ def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0,
     out_sr = np.zeros(shape)
     out_r2 = np.zeros(shape)
     out_reason = np.zeros(shape, np.uint8)
-    _fit_kernel(stats.bin_moments.reshape(n_cells, nb, 9), b_lo, b_hi, c_lo, c_hi,
-                int(search_points), float(min_count), int(min_bins), float(min_spread),
-                float(min_r2), out_a, out_b, out_c, out_sr, out_r2, out_reason)
+    if isinstance(row_chunk, bool) or not isinstance(row_chunk, (int, np.integer)) \
+            or row_chunk < 1:
+        raise ValueError(f"row_chunk must be a positive integer, got {row_chunk!r}")
+    kernel_args = (b_lo, b_hi, c_lo, c_hi, int(search_points), float(min_count),
+                   int(min_bins), float(min_spread), float(min_r2))
+    moments = stats.bin_moments.reshape(n_cells, nb, 9)
+    if mapper is None:
+        _fit_kernel(moments, *kernel_args, out_a, out_b, out_c, out_sr, out_r2, out_reason)
+    else:
+        bands = [slice(r * wc, min(r + int(row_chunk), hc) * wc)
+                 for r in range(0, hc, int(row_chunk))]
+        parts = mapper(_fit_rows, [(moments[band], *kernel_args) for band in bands])
+        for band, part in zip(bands, parts, strict=True):
+            for whole, piece in zip((out_a, out_b, out_c, out_sr, out_r2, out_reason), part,
+                                    strict=True):
+                whole[band] = piece
 
     reason = out_reason.reshape(hc, wc, 3)
     fallback = reason != FITTED

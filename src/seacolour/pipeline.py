@@ -5,20 +5,22 @@ pipeline runs from Python and from the CLI (a thin layer over this module). The 
 is in :mod:`seacolour.stats`, :mod:`seacolour.fit` and :mod:`seacolour.correct`; this module
 only reads, schedules and writes.
 
-Parallelism: images are decoded, accumulated and corrected in a small thread pool (OpenCV,
-tifffile and the numba kernels release the GIL), so decoding one image overlaps computing on
-another. Each statistics worker owns its own :class:`~seacolour.stats.SurveyStats` over a
-fixed, interleaved share of the images and the shares are merged in a fixed order, so the
-result does not depend on thread timing.
+Parallelism: every per-image loop runs on a :class:`~seacolour.scheduler.Scheduler` (a
+local thread pool by default, or Dask's schedulers and clusters). The statistics pass cuts
+the images into fixed jobs, each with its own :class:`~seacolour.stats.SurveyStats`, merged
+by a fixed tree; the per-pixel fit runs in bands of rows; ``correct`` is one job per image.
+Results are bit for bit the same on every scheduler.
+
+Faults: an image (or range map) that cannot be decoded is skipped with a warning naming it
+and listed in the model (``survey.skipped``) or in the correction's job journal, unless
+``strict``. ``correct`` resumes an interrupted run of the same job (:mod:`seacolour.journal`).
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import threading
-from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,14 +28,17 @@ import numpy as np
 
 from seacolour.correct import MODES, CorrectionParams, correct_image, correction_params
 from seacolour.fit import check_target, fit_attenuation
+from seacolour.journal import Journal, file_digest, fingerprint
 from seacolour.model import load_model, save_model
 from seacolour.progress import Progress
+from seacolour.scheduler import Scheduler, job_chunks
 from seacolour.stats import SurveyStats, accumulate, merge, range_bin_edges
 from seacolour.survey import (
     ImageOptions,
     Survey,
     SurveyError,
     SurveyItem,
+    UnreadableFileError,
     discover_survey,
     load_item,
     read_range,
@@ -47,11 +52,6 @@ DEFAULT_BINS = 32
 DEFAULT_SAMPLE = 200
 MODEL_NAME = "model.npz"
 _EDGE_SAMPLE = 24  # range maps read to choose the bin edges
-
-
-def default_workers() -> int:
-    """Threads for per-image work: the machine's cores, at most 4."""
-    return max(1, min(4, os.cpu_count() or 1))
 
 
 def _check_int(name: str, value: object, low: int) -> int:
@@ -72,22 +72,16 @@ def sample_items(items: Sequence[SurveyItem], sample: int | None, seed: int
     return [items[i] for i in sorted(pick)]
 
 
-class _Reporter:
-    """Thread-safe ``progress(done, total)`` from several workers."""
-
-    def __init__(self, total: int, progress: Progress | None) -> None:
-        self.total, self.done, self.progress = total, 0, progress
-        self._lock = threading.Lock()
-
-    def step(self) -> None:
-        with self._lock:
-            self.done += 1
-            if self.progress is not None:
-                self.progress(self.done, self.total)
-
-
-def _image_size(items: Sequence[SurveyItem], options: ImageOptions | None) -> tuple[int, int]:
-    return read_image(items[0].image, options).shape[:2]
+def _image_size(items: Sequence[SurveyItem], options: ImageOptions | None,
+                strict: bool = True) -> tuple[int, int]:
+    """The survey's image size, from the first image that decodes (``strict``: the first)."""
+    for item in items:
+        try:
+            return read_image(item.image, options).shape[:2]
+        except UnreadableFileError:
+            if strict:
+                raise
+    raise SurveyError(f"{items[0].image.parent}: no image of the survey can be read")
 
 
 def _check_size(item: SurveyItem, image: np.ndarray, size: tuple[int, int]) -> None:
@@ -96,11 +90,65 @@ def _check_size(item: SurveyItem, image: np.ndarray, size: tuple[int, int]) -> N
                           f"survey's images are {size[1]}x{size[0]}")
 
 
+def _load(item: SurveyItem, options: ImageOptions | None, size: tuple[int, int],
+          strict: bool) -> tuple[np.ndarray, np.ndarray | None] | str:
+    """The item's image and range map, or (not ``strict``) why a file of it cannot be read."""
+    try:
+        image, ranges = load_item(item, options)
+    except UnreadableFileError as exc:
+        if strict:
+            raise
+        return str(exc)
+    _check_size(item, image, size)
+    return image, ranges
+
+
+def _warn_skipped(skipped: Sequence[str], stage: str) -> None:
+    for message in skipped:
+        log.warning("%s: skipped an unreadable file: %s", stage, message)
+
+
+@dataclass
+class StatsPass:
+    """What one statistics pass gathered.
+
+    Attributes
+    ----------
+    stats : SurveyStats
+    skipped : list of str
+        One message per image left out because it (or its range map) cannot be read.
+    """
+
+    stats: SurveyStats
+    skipped: list[str] = field(default_factory=list)
+
+
+def _stats_job(items: Sequence[SurveyItem], size: tuple[int, int], edges: np.ndarray,
+               grid: int, options: ImageOptions | None, strict: bool) -> StatsPass:
+    part = StatsPass(SurveyStats.empty(size[0], size[1], edges, grid=grid))
+    for item in items:
+        loaded = _load(item, options, size, strict)
+        if isinstance(loaded, str):
+            part.skipped.append(loaded)
+        else:
+            accumulate(part.stats, *loaded)
+    return part
+
+
+def _merge_passes(a: StatsPass, b: StatsPass) -> StatsPass:
+    return StatsPass(merge(a.stats, b.stats), a.skipped + b.skipped)
+
+
 def survey_stats(items: Sequence[SurveyItem], *, bins: int = DEFAULT_BINS,
                  grid: int = DEFAULT_GRID, options: ImageOptions | None = None,
-                 workers: int | None = None, progress: Progress | None = None
-                 ) -> SurveyStats:
+                 scheduler: Scheduler | str | None = None, workers: int | None = None,
+                 strict: bool = False, progress: Progress | None = None) -> StatsPass:
     """One streaming statistics pass over survey images (memory independent of their number).
+
+    The images are cut into jobs (:func:`~seacolour.scheduler.job_chunks`); each job
+    accumulates its own :class:`~seacolour.stats.SurveyStats` and the partial statistics
+    are merged by the scheduler's fixed tree (:meth:`~seacolour.scheduler.Scheduler.reduce`),
+    so the result is bit for bit the same on every scheduler.
 
     Parameters
     ----------
@@ -112,46 +160,51 @@ def survey_stats(items: Sequence[SurveyItem], *, bins: int = DEFAULT_BINS,
         Grid stride of the range-binned statistics (see :class:`~seacolour.stats.SurveyStats`).
     options : ImageOptions, optional
         How to read the images.
+    scheduler : Scheduler or str, optional
+        Where the jobs run (see :mod:`seacolour.scheduler`; default ``local``).
     workers : int, optional
-        Threads (default :func:`default_workers`); each holds its own statistics.
+        Local workers (default :func:`~seacolour.scheduler.default_workers`).
+    strict : bool
+        Raise on an image or range map that cannot be read, instead of skipping it.
     progress : callable, optional
-        ``progress(done, total)`` after each image.
+        ``progress(done, total)`` in images, as jobs finish.
+
+    Returns
+    -------
+    StatsPass
+        The statistics and the messages of the skipped images.
     """
     if not items:
         raise ValueError("items must hold at least one image")
     bins = _check_int("bins", bins, 1)
     grid = _check_int("grid", grid, 1)
-    workers = _check_int("workers", default_workers() if workers is None else workers, 1)
-    size = _image_size(items, options)
+    scheduler = Scheduler.of(scheduler, workers)
+    size = _image_size(items, options, strict)
     with_range = [item for item in items if item.range is not None]
+    edges = None
     if with_range:
         step = max(1, len(with_range) // _EDGE_SAMPLE)
-        edges = range_bin_edges(read_range(item.range)[::4, ::4]
-                                for item in with_range[::step][:_EDGE_SAMPLE])
-    else:
+        maps = []
+        for item in with_range[::step][:_EDGE_SAMPLE]:
+            try:
+                maps.append(read_range(item.range)[::4, ::4])
+            except UnreadableFileError:
+                if strict:
+                    raise
+        if maps:
+            edges = range_bin_edges(maps)
+            if bins != len(edges) - 1:
+                edges = np.linspace(edges[0], edges[-1], bins + 1)
+    if edges is None:
         edges = np.linspace(0.0, 1.0, bins + 1)  # unused: no image has a range map
-    if with_range and bins != len(edges) - 1:
-        edges = np.linspace(edges[0], edges[-1], bins + 1)
-    reporter = _Reporter(len(items), progress)
-
-    def run(share: Sequence[SurveyItem]) -> SurveyStats:
-        stats = SurveyStats.empty(size[0], size[1], edges, grid=grid)
-        for item in share:
-            image, ranges = load_item(item, options)
-            _check_size(item, image, size)
-            accumulate(stats, image, ranges)
-            reporter.step()
-        return stats
-
-    shares = [items[k::workers] for k in range(min(workers, len(items)))]
-    if len(shares) == 1:
-        return run(shares[0])
-    with ThreadPoolExecutor(len(shares)) as pool:
-        partial = list(pool.map(run, shares))
-    total = partial[0]
-    for part in partial[1:]:
-        total = merge(total, part)
-    return total
+    jobs = [[items[i] for i in job] for job in job_chunks(len(items))]
+    result = scheduler.reduce(_stats_job, jobs, _merge_passes,
+                              shared=(size, edges, grid, options, bool(strict)),
+                              weights=[len(job) for job in jobs], progress=progress)
+    if result.stats.n_images == 0:
+        raise SurveyError(f"{items[0].image.parent}: none of the {len(items)} images can be "
+                          f"read (first: {result.skipped[0]})")
+    return result
 
 
 def _check_new_file(path: Path, overwrite: bool) -> None:
@@ -163,8 +216,10 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "attenuation",
                out: str | os.PathLike | None = None, target_mean: float = 0.5,
                target_std: float = 0.16, bins: int = DEFAULT_BINS, grid: int = DEFAULT_GRID,
                sample: int | None = DEFAULT_SAMPLE, seed: int = 0,
-               options: ImageOptions | None = None, workers: int | None = None,
-               overwrite: bool = False, progress: Progress | None = None) -> Path:
+               options: ImageOptions | None = None,
+               scheduler: Scheduler | str | None = None, workers: int | None = None,
+               strict: bool = False, overwrite: bool = False,
+               progress: Progress | None = None) -> Path:
     """Fit a survey's correction model and write it (the ``fit`` stage).
 
     Parameters
@@ -189,8 +244,14 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "attenuation",
         Seed of the subsample.
     options : ImageOptions, optional
         How to read the images.
+    scheduler : Scheduler or str, optional
+        Where the statistics pass and the per-pixel fit run (:mod:`seacolour.scheduler`;
+        default ``local``). The model is bit for bit the same on every scheduler.
     workers : int, optional
-        Threads for the statistics pass.
+        Local workers.
+    strict : bool
+        Raise on an unreadable image or range map instead of skipping it with a warning;
+        skipped images are listed in the model (``survey.skipped``, see ``inspect``).
     overwrite : bool
         Replace an existing model file.
     progress : callable, optional
@@ -203,13 +264,13 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "attenuation",
     """
     params, path = _fit(survey, mode=mode, out=out, target_mean=target_mean,
                         target_std=target_std, bins=bins, grid=grid, sample=sample, seed=seed,
-                        options=options, workers=workers, overwrite=overwrite,
-                        progress=progress)
+                        options=options, scheduler=scheduler, workers=workers,
+                        strict=strict, overwrite=overwrite, progress=progress)
     return path
 
 
 def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed, options,
-         workers, overwrite, progress) -> tuple[CorrectionParams, Path]:
+         scheduler, workers, strict, overwrite, progress) -> tuple[CorrectionParams, Path]:
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     if sample is not None:
@@ -220,17 +281,21 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
     check_target(target_mean, target_std)  # before the long pass, not after it
     _warn_missing_ranges(found)
     items = sample_items(found.items, sample, seed)
-    stats = survey_stats(items, bins=bins, grid=grid, options=options, workers=workers,
-                         progress=progress)
-    fit = fit_attenuation(stats) if mode == "attenuation" else None
+    scheduler = Scheduler.of(scheduler, workers)
+    gathered = survey_stats(items, bins=bins, grid=grid, options=options, scheduler=scheduler,
+                            strict=strict, progress=progress)
+    _warn_skipped(gathered.skipped, "fit")
+    stats = gathered.stats
+    fit = (fit_attenuation(stats, mapper=lambda func, jobs: scheduler.map(func, jobs))
+           if mode == "attenuation" else None)
     from seacolour.ranges import read_ranges_summary
 
     summary = read_ranges_summary(found.root)
     # Range maps supplied with the survey are metres by the contract.
     units = "metres" if summary is None or summary.get("units") == "metres" else "model units"
     description = {"root": str(found.root.resolve()), "images": len(found.items),
-                   "images_used": len(items), "sample_seed": seed if sample else None,
-                   "range_units": units}
+                   "images_used": stats.n_images, "sample_seed": seed if sample else None,
+                   "range_units": units, "skipped": gathered.skipped}
     params = correction_params(stats, mode, fit=fit, target_mean=target_mean,
                                target_std=target_std, survey=description)
     return params, save_model(path, params)
@@ -252,15 +317,23 @@ def _output_dir(found: Survey, out_dir: str | os.PathLike) -> Path:
     return out
 
 
+JOURNAL = ".seacolour-correct.json"
+
+
 def correct_survey(survey: str | os.PathLike, model: str | os.PathLike | CorrectionParams,
                    out_dir: str | os.PathLike, *, fmt: str = "png16",
                    overwrite: bool = False, options: ImageOptions | None = None,
-                   workers: int | None = None, progress: Progress | None = None
-                   ) -> list[Path]:
+                   scheduler: Scheduler | str | None = None, workers: int | None = None,
+                   strict: bool = False, progress: Progress | None = None) -> CorrectResult:
     """Correct every image of a survey with a model (the ``correct`` stage).
 
     Pixels with unknown range, and images without a range map, get the per-pixel
     grey-world correction (Eq. 15); the others Eq. 18 in mode ``attenuation``.
+
+    Resumable: each image is written atomically and ``OUT/.seacolour-correct.json`` records
+    the job (model digest, format, options, images). Rerun with the same arguments after an
+    interruption, it keeps the images already written and makes the missing ones; outputs
+    of any other job are an error without ``overwrite``.
 
     Parameters
     ----------
@@ -273,61 +346,102 @@ def correct_survey(survey: str | os.PathLike, model: str | os.PathLike | Correct
     fmt : {"png16", "tif16", "jpg8"}
         Output format.
     overwrite : bool
-        Replace existing outputs; otherwise an existing output is an error (before any
-        image is written).
+        Redo and replace every output.
     options : ImageOptions, optional
         How to read the images.
+    scheduler : Scheduler or str, optional
+        Where the per-image jobs run (:mod:`seacolour.scheduler`; default ``local``).
     workers : int, optional
-        Threads (read, correct and write overlap across images).
+        Local workers.
+    strict : bool
+        Raise on an unreadable image or range map instead of skipping it (with a warning).
     progress : callable, optional
         ``progress(done, total)`` per image.
 
     Returns
     -------
-    list of pathlib.Path
-        The corrected images, in survey order.
+    CorrectResult
+        The corrected images in survey order, and the skipped ones.
     """
     if fmt not in IMAGE_FORMATS:
         raise ValueError(f"fmt must be one of {', '.join(IMAGE_FORMATS)}, got {fmt!r}")
-    workers = _check_int("workers", default_workers() if workers is None else workers, 1)
+    scheduler = Scheduler.of(scheduler, workers)
     found = discover_survey(survey)
     out = _output_dir(found, out_dir)
     suffix = IMAGE_FORMATS[fmt][0]
     targets = [out / f"{item.stem}{suffix}" for item in found.items]
-    if not overwrite:
-        existing = [t for t in targets if t.exists()]
-        if existing:
-            raise ValueError(f"{existing[0]} exists ({len(existing)} outputs in {out}); "
-                             "pass overwrite=True (--overwrite) to replace them")
-    size = _image_size(found.items, options)
+    size = _image_size(found.items, options, strict)
     if isinstance(model, CorrectionParams):
         params = model
         if (params.height, params.width) != size:
             raise ValueError(f"model is for {params.width}x{params.height} images but the "
                              f"survey's are {size[1]}x{size[0]}")
+        digest = _params_digest(params)
     else:
         params = load_model(model, expect_size=size)
+        digest = file_digest(model)
+    job = fingerprint({"stage": "correct", "model": digest, "fmt": fmt,
+                       "options": repr(options), "survey": str(found.root.resolve()),
+                       "images": [item.image.name for item in found.items]})
+    journal = Journal.begin(out / JOURNAL, job, targets,
+                            [t for t in targets if t.exists()], overwrite)
     if params.mode == "attenuation":
         _warn_missing_ranges(found)
-    out.mkdir(parents=True, exist_ok=True)
-    reporter = _Reporter(len(found.items), progress)
+    todo = [(item, target) for item, target in zip(found.items, targets, strict=True)
+            if target not in journal.done]
+    done = len(targets) - len(todo)
 
-    def one(job: tuple[SurveyItem, Path]) -> Path:
-        item, target = job
-        image, ranges = load_item(item, options)
-        _check_size(item, image, size)
-        written = write_image(target, correct_image(image, ranges, params), fmt)
-        reporter.step()
-        return written
+    def report(n: int, total: int) -> None:
+        if progress is not None:
+            progress(done + n, len(targets))
 
-    return _map(one, zip(found.items, targets, strict=True), workers)
+    messages = scheduler.map(_correct_job, todo, shared=(params, size, fmt, options, strict),
+                             progress=report)
+    skipped = [m for m in messages if m is not None]
+    _warn_skipped(skipped, "correct")
+    journal.finish(skipped)
+    return CorrectResult([t for t in targets if t.exists()], skipped)
 
 
-def _map(func: Callable, jobs: Iterable, workers: int) -> list:
-    if workers == 1:
-        return [func(job) for job in jobs]
-    with ThreadPoolExecutor(workers) as pool:
-        return list(pool.map(func, jobs))
+@dataclass
+class CorrectResult:
+    """What :func:`correct_survey` wrote.
+
+    Attributes
+    ----------
+    written : list of Path
+        The corrected images, in survey order (kept ones of a resumed job included).
+    skipped : list of str
+        One message per image that could not be read (no output for it).
+    """
+
+    written: list[Path]
+    skipped: list[str] = field(default_factory=list)
+
+
+def _correct_job(job: tuple[SurveyItem, Path], params: CorrectionParams,
+                 size: tuple[int, int], fmt: str, options: ImageOptions | None,
+                 strict: bool) -> str | None:
+    item, target = job
+    loaded = _load(item, options, size, strict)
+    if isinstance(loaded, str):
+        return loaded
+    write_image(target, correct_image(*loaded, params), fmt)
+    return None
+
+
+def _params_digest(params: CorrectionParams) -> str:
+    import hashlib
+
+    digest = hashlib.sha256(repr((params.mode, params.target_mean, params.target_std,
+                                  params.height, params.width)).encode())
+    arrays = [params.global_mean, params.global_std, params.pixel_mean, params.pixel_std]
+    if params.fit is not None:
+        fit = params.fit
+        arrays += [fit.edges, fit.a_star, fit.b, fit.c, fit.sigma_r, fit.reason]
+    for array in arrays:
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
 
 
 @dataclass
@@ -357,6 +471,8 @@ class RunResult:
         The colour-consistent textured model (``OUT/texture/model.ply``).
     report : Path or None
         ``OUT/report/index.html``.
+    skipped : list of str
+        Images the correction skipped as unreadable (the fit's are in the model).
     """
 
     out: Path
@@ -369,6 +485,7 @@ class RunResult:
     consistency: Path | None = None
     texture: Path | None = None
     report: Path | None = None
+    skipped: list[str] = field(default_factory=list)
 
 
 def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
@@ -378,9 +495,10 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
                sample: int | None = DEFAULT_SAMPLE, seed: int = 0,
                truth: str | os.PathLike | None = None, evaluate: bool = True,
                report: bool = True, command: str | None = None,
-               options: ImageOptions | None = None, workers: int | None = None,
-               overwrite: bool = False, progress: Callable[[str], Progress] | None = None
-               ) -> RunResult:
+               options: ImageOptions | None = None,
+               scheduler: Scheduler | str | None = None, workers: int | None = None,
+               strict: bool = False, overwrite: bool = False,
+               progress: Callable[[str], Progress] | None = None) -> RunResult:
     """Fit, correct, evaluate and report on a survey in one go (the ``run`` stage).
 
     Writes ``OUT/model.npz``, the corrected images in ``OUT/images/`` and, when the survey has
@@ -409,21 +527,26 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
     params, model_path = _fit(survey, mode="attenuation" if mode == "attenuation" or compare
                               else mode, out=out / MODEL_NAME, target_mean=target_mean,
                               target_std=target_std, bins=bins, grid=grid, sample=sample,
-                              seed=seed, options=options, workers=workers, overwrite=True,
+                              seed=seed, options=options, scheduler=scheduler,
+                              workers=workers, strict=strict, overwrite=True,
                               progress=bar("fit"))
     modes = [m for m in MODES if compare or m == mode]
     folders: dict[str, Path] = {}
     for name in modes:
         folder = out / "images" if name == mode else out / "compare" / name
         these = params if name == params.mode else _with_mode(params, name)
-        correct_survey(survey, these, folder, fmt=fmt, overwrite=True, options=options,
-                       workers=workers, progress=bar(f"correct {name}"))
+        corrected = correct_survey(survey, these, folder, fmt=fmt, overwrite=True,
+                                   options=options, scheduler=scheduler, workers=workers,
+                                   strict=strict, progress=bar(f"correct {name}"))
+        if name == mode:
+            skipped = corrected.skipped
         folders[name] = folder
     if params.mode != mode:  # the model file holds the mode asked for
         params = _with_mode(params, mode)
         save_model(model_path, params)
     result = RunResult(out, model_path, folders[mode],
-                       compared={k: v for k, v in folders.items() if k != mode})
+                       compared={k: v for k, v in folders.items() if k != mode},
+                       skipped=skipped)
     if not evaluate:
         return result
     if found.sfm is None:
@@ -437,12 +560,13 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
     result.metrics_file = write_bytes_atomic(
         out / "metrics.json", (_json(result.metrics) + "\n").encode())
     if report:
-        _report(result, found, folders, mode, options, command, bar)
+        _report(result, found, folders, mode, options, Scheduler.of(scheduler, workers),
+                command, bar)
     return result
 
 
 def _report(result: RunResult, found: Survey, folders: dict[str, Path], mode: str,
-            options: ImageOptions | None, command: str | None,
+            options: ImageOptions | None, scheduler: Scheduler, command: str | None,
             bar: Callable[[str], Progress | None]) -> None:
     """The run's plots, surface consistency maps, textured model and HTML report."""
     from seacolour.plots import make_plots
@@ -463,7 +587,7 @@ def _report(result: RunResult, found: Survey, folders: dict[str, Path], mode: st
         result.consistency = out / "consistency"
         result.texture = texture_survey(found.root, folders[mode],
                                         out / "texture" / "model.ply", overwrite=True,
-                                        progress=bar("texture"))
+                                        scheduler=scheduler, progress=bar("texture"))
     result.report = write_report(out, out / "report", survey=found.root, command=command,
                                  overwrite=True, options=options)
 

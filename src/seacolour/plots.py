@@ -234,7 +234,7 @@ def sample_pixels(survey: str | os.PathLike | Survey, pixels: Sequence[tuple[int
         size than ``expect_size`` or than the first image (:class:`SurveyError`).
     """
     # Imported here: the pipeline may come to import this module (a plots stage).
-    from seacolour.pipeline import default_workers
+    from seacolour.scheduler import default_workers
 
     found = _as_survey(survey)
     items = found.items

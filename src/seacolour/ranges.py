@@ -50,29 +50,34 @@ s``), so model units give the same corrected images, only ``b`` is no longer per
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
+import threading
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from seacolour.journal import Journal, file_digest, fingerprint
 from seacolour.progress import Progress
+from seacolour.scheduler import Scheduler
 from seacolour.sfm.mesh import check_mesh
 from seacolour.sfm.model import Camera, View
 from seacolour.survey.io import (
     IMAGE_SUFFIXES,
     RANGE_SUFFIXES,
     SurveyError,
+    read_range,
     write_bytes_atomic,
     write_range,
 )
 
 RANGE_METHODS = ("mesh", "points")
 RANGES_JSON = "ranges.json"
+RANGES_JOURNAL = "ranges-job.json"
 
 
 @dataclass(frozen=True)
@@ -636,16 +641,20 @@ class MeshRanges:
 
     def range_map(self, view: View) -> np.ndarray:
         """``(H, W)`` float32 Euclidean range of every pixel of ``view``, NaN on a miss."""
+        return self.range_map_by(view)[0]
+
+    def range_map_by(self, view: View) -> tuple[np.ndarray, bool]:
+        """:meth:`range_map`, and whether the rasteriser fell back to Embree for it."""
         grid = self.grid(view.camera)
         if self.rasteriser is not None:
             result = self.rasteriser.depth(view, grid, faces=False)
             if result is not None:
                 out = np.empty(result[0].shape, np.float32)
                 _kernels()["to_range"](result[0], grid.norm, out)
-                return out
+                return out, False
             with self._lock:
                 self.fallbacks += 1
-        return range_map(view, self.caster, grid.rays)
+        return range_map(view, self.caster, grid.rays), self.rasteriser is not None
 
 
 def _morton(points: np.ndarray, bits: int = 10) -> np.ndarray:
@@ -845,7 +854,8 @@ def _match_survey(views: list[View], survey, model: Path):
 def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | None = None,
                    mesh: str | os.PathLike | None = None,
                    metashape: str | os.PathLike | None = None, method: str | None = None,
-                   scale: float | None = None, workers: int = 1, overwrite: bool = False,
+                   scale: float | None = None, scheduler: Scheduler | str | None = None,
+                   workers: int | None = None, overwrite: bool = False,
                    engine: str = "raster", min_hit_fraction: float = 0.25,
                    progress: Progress | None = None) -> RangesResult:
     """Write ``ranges/<stem>.tif`` for every survey image the camera model registers.
@@ -868,11 +878,17 @@ def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | N
         observes, interpolated; needs a COLMAP model with tracks).
     scale : float, optional
         Metres per model unit. Giving it (even 1.0) declares the result metric.
-    workers : int
-        Threads over images (the rasteriser, the point interpolation and the TIFF writer
-        release the GIL; Embree does not).
+    scheduler : Scheduler or str, optional
+        Where the per-image jobs run (:mod:`seacolour.scheduler`; default ``local``: threads,
+        as the rasteriser, the point interpolation and the TIFF writer release the GIL).
+        Worker processes read and index the mesh once each.
+    workers : int, optional
+        Local workers.
     overwrite : bool
         Replace existing range maps of the registered images (of any range suffix).
+        Without it, existing range maps are an error unless a run of this same job
+        (``SURVEY/seacolour/ranges-job.json``: same model, mesh, method, scale) made them:
+        then the run resumes, keeping them and making the missing ones.
     engine : {"raster", "embree"}
         Method ``"mesh"``: exact z-buffer rasterisation with Embree as fallback, or Embree
         ray casting throughout (see :class:`MeshRanges`); same ranges, raster is faster.
@@ -901,8 +917,7 @@ def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | N
         raise ValueError(f"method must be one of {', '.join(RANGE_METHODS)}, got {method!r}")
     if scale is not None:
         scale = _check_positive("scale", scale)
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    scheduler = Scheduler.of(scheduler, workers)
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if not 0 <= float(min_hit_fraction) <= 1:
@@ -931,9 +946,6 @@ def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | N
                        if (survey.root / "ranges" / f"{stem}{suffix}").exists()]
                 for stem in matched}
     clash = [p for paths in existing.values() for p in paths]
-    if clash and not overwrite:
-        raise ValueError(f"{clash[0]} exists ({len(clash)} range maps would be replaced); "
-                         "pass overwrite=True (--overwrite) to replace them")
 
     frame_name, extra_scale, meshes, fraction = "model", 1.0, None, None
     views_by_stem = {stem: view for stem, (view, _) in matched.items()}
@@ -979,49 +991,45 @@ def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | N
         notes.append(f"mesh matched Metashape's internal frame: ranges scaled by the chunk "
                      f"scale {extra_scale:g}")
 
-    rays_cache: dict[Camera, np.ndarray] = {}
-    if method == "points":
-        for view in views_by_stem.values():
-            if view.camera not in rays_cache:
-                rays_cache[view.camera] = view.camera.pixel_rays()
-
-    def one(stem: str) -> tuple[str, float]:
+    stems = sorted(matched)
+    if method == "mesh":
+        source = _MeshSource(str(mesh_path.resolve()), engine, file_digest(mesh_path))
+        _remember_mesh(source, meshes)  # local workers use the one built here
+    else:
+        source = None
+    job = fingerprint({"stage": "ranges", "method": method, "engine": engine,
+                       "factor": factor, "model": _model_digest(model_path),
+                       "mesh": None if source is None else source.digest,
+                       "views": [views_by_stem[s].name for s in stems]})
+    journal = Journal.begin(survey.work_dir / RANGES_JOURNAL, job,
+                            [targets[s] for s in stems], clash, overwrite)
+    todo = [s for s in stems if targets[s] not in journal.done]
+    jobs = []
+    for stem in todo:
         view = views_by_stem[stem]
-        if meshes is not None:
-            ranges = meshes.range_map(view)
-        else:
-            rays = rays_cache[view.camera]
+        xyz = None
+        if points is not None:
             idx = points.observed.get(matched[stem][0].name)
             if points.observed:
                 xyz = points.xyz[idx] if idx is not None else np.zeros((0, 3))
             else:
                 xyz = _points_in_view(view, points.xyz)
-            ranges = interpolate_point_ranges(view, xyz, rays)
-        if factor != 1.0:
-            ranges = ranges * np.float32(factor)
-        write_range(targets[stem], ranges)
-        for old in existing[stem]:
-            if old != targets[stem]:
-                old.unlink(missing_ok=True)
-        return stem, float(np.isfinite(ranges).mean())
+        jobs.append((stem, view, xyz, targets[stem], existing[stem]))
+    done = len(stems) - len(todo)
 
-    stems = sorted(matched)
-    coverage: dict[str, float] = {}
-    total = len(stems)
-    if workers == 1:
-        results = map(one, stems)
-        pool = None
-    else:
-        pool = ThreadPoolExecutor(max_workers=workers)
-        results = pool.map(one, stems)
-    try:
-        for done, (stem, cov) in enumerate(results, start=1):
-            coverage[stem] = cov
-            if progress is not None:
-                progress(done, total)
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
+    def report(n: int, total: int) -> None:
+        if progress is not None:
+            progress(done + n, len(stems))
+
+    results = scheduler.map(_range_job, jobs, shared=(source, factor),
+                                                   progress=report)
+    coverage = {stem: cov for stem, cov, _ in results}
+    fell_back = sum(fb for _, _, fb in results)
+    for stem in stems:
+        if stem not in coverage:  # kept from an interrupted run of this same job
+            kept = read_range(targets[stem])
+            coverage[stem] = float(np.isfinite(kept).mean())
+    journal.finish()
 
     missing = [item.image.name for item in survey.items if item.stem not in matched]
     result = RangesResult(
@@ -1031,9 +1039,68 @@ def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | N
         mesh=mesh_path if method == "mesh" else None, frame=frame_name,
         hit_fraction=fraction, notes=notes,
         engine=None if meshes is None else engine,
-        fallbacks=0 if meshes is None else meshes.fallbacks)
+        fallbacks=0 if meshes is None else fell_back)
     _write_summary(survey.work_dir / RANGES_JSON, result)
     return result
+
+
+@dataclass(frozen=True)
+class _MeshSource:
+    """What a worker needs to build (once) the :class:`MeshRanges` of a job."""
+
+    path: str
+    engine: str
+    digest: str
+
+
+# Per-process memo of the job's mesh: a worker process or cluster worker reads and indexes
+# the mesh once for all the range maps it makes, and local threads share the parent's.
+_MESHES: dict[_MeshSource, MeshRanges] = {}
+_MESHES_LOCK = threading.Lock()
+
+
+def _remember_mesh(source: _MeshSource, meshes: MeshRanges) -> None:
+    with _MESHES_LOCK:
+        _MESHES.clear()
+        _MESHES[source] = meshes
+
+
+def _mesh_for(source: _MeshSource) -> MeshRanges:
+    with _MESHES_LOCK:
+        if source not in _MESHES:
+            from seacolour.sfm.mesh import read_mesh
+
+            _MESHES.clear()
+            _MESHES[source] = MeshRanges(*read_mesh(Path(source.path)), source.engine)
+        return _MESHES[source]
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_rays(camera: Camera) -> np.ndarray:
+    return camera.pixel_rays()
+
+
+def _range_job(job: tuple, source: _MeshSource | None, factor: float
+               ) -> tuple[str, float, bool]:
+    """Make and write one range map: ``(stem, coverage, fell back to Embree)``."""
+    stem, view, xyz, target, existing = job
+    fell_back = False
+    if source is not None:
+        ranges, fell_back = _mesh_for(source).range_map_by(view)
+    else:
+        ranges = interpolate_point_ranges(view, xyz, _pixel_rays(view.camera))
+    if factor != 1.0:
+        ranges = ranges * np.float32(factor)
+    write_range(target, ranges)
+    for old in existing:
+        if old != target:
+            old.unlink(missing_ok=True)
+    return stem, float(np.isfinite(ranges).mean()), fell_back
+
+
+def _model_digest(model: Path) -> str:
+    files = sorted(model.iterdir()) if model.is_dir() else [model]
+    return fingerprint({f.name: file_digest(f) for f in files if f.is_file()})
 
 
 def _points_in_view(view: View, xyz: np.ndarray) -> np.ndarray:

@@ -75,6 +75,7 @@ from seacolour.evaluate import (
     visible_points,
 )
 from seacolour.progress import Progress
+from seacolour.scheduler import Scheduler, job_chunks
 from seacolour.sfm.mesh import check_mesh
 from seacolour.sfm.model import View
 from seacolour.survey.contract import Survey
@@ -367,6 +368,7 @@ class _Reservoir:
         self.weight = np.zeros((n, k), np.float32)
         self.colour = np.zeros((n, k, 3), np.uint16)
         self.views = np.zeros(n, np.int32)
+        self.used = 0  # images that took part
 
     def add(self, index: np.ndarray, samples: np.ndarray, weight: np.ndarray) -> None:
         # One image sees a point once, so the indices are unique and fancy assignment is safe.
@@ -377,6 +379,22 @@ class _Reservoir:
         self.weight[index, slot] = weight[better]
         self.colour[index, slot] = np.round(
             np.clip(samples[better], 0.0, 1.0) * 65535.0).astype(np.uint16)
+
+    @staticmethod
+    def merge(a: _Reservoir, b: _Reservoir) -> _Reservoir:
+        """The reservoir of both view sets: per point the ``k`` best of the ``2k`` samples."""
+        k = a.weight.shape[1]
+        weight = np.concatenate([a.weight, b.weight], axis=1)
+        colour = np.concatenate([a.colour, b.colour], axis=1)
+        # Stable on the negated weights: equal weights keep a's sample first, as the
+        # streaming add (strictly better replaces) would.
+        best = np.argsort(-weight, axis=1, kind="stable")[:, :k]
+        out = _Reservoir(0, k)
+        out.weight = np.take_along_axis(weight, best, axis=1)
+        out.colour = np.take_along_axis(colour, best[:, :, None], axis=1)
+        out.views = a.views + b.views
+        out.used = a.used + b.used
+        return out
 
     def reduce(self) -> np.ndarray:
         out = np.zeros((len(self.views), 3), np.float32)
@@ -442,8 +460,8 @@ def _check_max_views(max_views: int) -> int:
 
 def point_colours(points: np.ndarray, normals: np.ndarray | None, views: Sequence[View],
                   image_loader: ImageLoader, *, max_views: int = DEFAULT_MAX_VIEWS,
-                  tolerance: float = RANGE_TOLERANCE, progress: Progress | None = None
-                  ) -> SurfaceColours:
+                  tolerance: float = RANGE_TOLERANCE, progress: Progress | None = None,
+                  scheduler: Scheduler | str | None = None) -> SurfaceColours:
     """Robust, view-weighted colours of surface points from a stream of images.
 
     Parameters
@@ -464,7 +482,11 @@ def point_colours(points: np.ndarray, normals: np.ndarray | None, views: Sequenc
     tolerance : float
         Relative range agreement for visibility (default 2%).
     progress : callable, optional
-        ``progress(done, len(views))`` after each view.
+        ``progress(done, len(views))`` as chunks of views finish.
+    scheduler : Scheduler or str, optional
+        Where the chunks of views run (:mod:`seacolour.scheduler`; default ``local``). Each
+        chunk keeps its own reservoir of the best samples per point, merged by a fixed
+        tree, so the colours are bit for bit the same on every scheduler.
 
     Returns
     -------
@@ -481,10 +503,24 @@ def point_colours(points: np.ndarray, normals: np.ndarray | None, views: Sequenc
         length = np.linalg.norm(normals, axis=1, keepdims=True)
         with np.errstate(invalid="ignore", divide="ignore"):
             normals = np.where(length > 0, normals / length, 0.0).astype(np.float32)
+    views = list(views)
+    if not views:
+        return SurfaceColours(np.zeros((len(points), 3), np.float32),
+                              np.zeros(len(points), np.int32), 0)
+    jobs = [views[r.start:r.stop] for r in job_chunks(len(views), least=16)]
+    reservoir = Scheduler.of(scheduler).reduce(
+        _colour_job, jobs, _Reservoir.merge,
+        shared=(points, normals, image_loader, culler, max_views, tolerance),
+        weights=[len(job) for job in jobs], progress=progress)
+    return SurfaceColours(reservoir.reduce(), reservoir.views, reservoir.used)
+
+
+def _colour_job(views: Sequence[View], points: np.ndarray, normals: np.ndarray | None,
+                image_loader: ImageLoader, culler: ViewCuller, max_views: int,
+                tolerance: float) -> _Reservoir:
+    """The reservoir of one chunk of views (a job of :func:`point_colours`)."""
     reservoir = _Reservoir(len(points), max_views)
-    used = 0
-    for view, image, ranges, index, uv in visible_samples(views, image_loader, culler,
-                                                          progress):
+    for view, image, ranges, index, uv in visible_samples(views, image_loader, culler):
         ray = points[index] - view.centre
         dist = np.linalg.norm(ray, axis=1)
         clean = _clean_footprint(np.asarray(ranges), uv, dist, tolerance)
@@ -500,14 +536,14 @@ def point_colours(points: np.ndarray, normals: np.ndarray | None, views: Sequenc
             # so that the reservoir keeps it only when nothing better exists.
             weight = np.maximum(weight, 1e-30).astype(np.float32)
             reservoir.add(index, sample_bilinear(image, uv), weight)
-        used += 1
-    return SurfaceColours(reservoir.reduce(), reservoir.views, used)
+        reservoir.used += 1
+    return reservoir
 
 
 def vertex_colours(vertices: np.ndarray, faces: np.ndarray, views: Sequence[View],
                    image_loader: ImageLoader, *, max_views: int = DEFAULT_MAX_VIEWS,
-                   tolerance: float = RANGE_TOLERANCE, progress: Progress | None = None
-                   ) -> SurfaceColours:
+                   tolerance: float = RANGE_TOLERANCE, progress: Progress | None = None,
+                   scheduler: Scheduler | str | None = None) -> SurfaceColours:
     """Robust per-vertex colours of a mesh from a stream of images.
 
     The vertices are the surface points of :func:`point_colours`, weighted with their
@@ -519,7 +555,7 @@ def vertex_colours(vertices: np.ndarray, faces: np.ndarray, views: Sequence[View
         ``(V, 3)`` positions in the SfM world frame.
     faces : numpy.ndarray
         ``(F, 3)`` vertex indices.
-    views, image_loader, max_views, tolerance, progress
+    views, image_loader, max_views, tolerance, progress, scheduler
         As for :func:`point_colours`.
 
     Returns
@@ -529,7 +565,8 @@ def vertex_colours(vertices: np.ndarray, faces: np.ndarray, views: Sequence[View
     """
     vertices, faces = check_mesh(vertices, faces)
     return point_colours(vertices, vertex_normals(vertices, faces), views, image_loader,
-                         max_views=max_views, tolerance=tolerance, progress=progress)
+                         max_views=max_views, tolerance=tolerance, progress=progress,
+                         scheduler=scheduler)
 
 
 # --------------------------------------------------------------------------------------------
@@ -920,6 +957,8 @@ class SurveyImages:
         if not images_dir.is_dir():
             raise SurveyError(f"{images_dir}: images folder does not exist")
         images = files_by_stem(images_dir, IMAGE_SUFFIXES)[0]
+        if not images:
+            raise SurveyError(f"{images_dir}: no images ({', '.join(IMAGE_SUFFIXES)})")
         ranges = {item.stem: item.range for item in survey.items if item.range is not None}
         views = [view for view in read_model(survey.sfm) if view.stem in images]
         if not views:
@@ -985,6 +1024,7 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
                   out: str | os.PathLike, *, mesh: str | os.PathLike | None = None,
                   max_views: int = DEFAULT_MAX_VIEWS, texture_size: int | None = None,
                   options: ImageOptions | None = None, progress: Progress | None = None,
+                  scheduler: Scheduler | str | None = None, workers: int | None = None,
                   overwrite: bool = False) -> TextureResult:
     """Texture the survey mesh with an image set, and say what was written.
 
@@ -1014,7 +1054,11 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
     options : ImageOptions, optional
         How to read the images (the raw set may need a bit depth or Bayer pattern).
     progress : callable, optional
-        ``progress(done, total)`` after each image.
+        ``progress(done, total)`` in images.
+    scheduler : Scheduler or str, optional
+        Where the chunks of images run (:mod:`seacolour.scheduler`; default ``local``).
+    workers : int, optional
+        Local workers.
     overwrite : bool
         Replace existing output files.
 
@@ -1042,6 +1086,7 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
         raise ValueError(f"texture_size must be an integer from 16 to 16384, "
                          f"got {texture_size!r}")
     check_new_files(files, overwrite)
+    scheduler = Scheduler.of(scheduler, workers)
     image_set = SurveyImages.open(survey, images_dir, options)
     views = image_set.views
     mesh_path = Path(mesh) if mesh is not None else image_set.survey.mesh
@@ -1052,7 +1097,7 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
 
     if out.suffix.lower() == ".ply":
         colours = vertex_colours(vertices, faces, views, image_set, max_views=max_views,
-                                 progress=progress)
+                                 progress=progress, scheduler=scheduler)
         note = (f"seacolour texture: {colours.unseen} of {len(colours)} vertices seen by no "
                 f"image (black); {colours.images} images")
         write_bytes_atomic(out, _ply_bytes(vertices, faces, colours.to_uint8(), note))
@@ -1073,7 +1118,7 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
     corners = atlas.source[atlas.faces[face]]
     texel_normals = sum(bary[:, k:k + 1] * normals[corners[:, k]] for k in range(3))
     colours = point_colours(points, texel_normals, views, image_set, max_views=max_views,
-                            progress=progress)
+                            progress=progress, scheduler=scheduler)
     texture = np.zeros((atlas.height * atlas.width, 3), np.float32)
     texture[flat] = colours.colours
     mask = np.zeros(atlas.height * atlas.width, bool)
@@ -1099,6 +1144,7 @@ def texture_survey(survey: str | os.PathLike, images_dir: str | os.PathLike,
                    out: str | os.PathLike, *, mesh: str | os.PathLike | None = None,
                    max_views: int = DEFAULT_MAX_VIEWS, texture_size: int | None = None,
                    options: ImageOptions | None = None, progress: Progress | None = None,
+                   scheduler: Scheduler | str | None = None, workers: int | None = None,
                    overwrite: bool = False) -> Path:
     """Texture the survey mesh with an image set (the ``texture`` stage).
 
@@ -1112,4 +1158,4 @@ def texture_survey(survey: str | os.PathLike, images_dir: str | os.PathLike,
     """
     return texture_model(survey, images_dir, out, mesh=mesh, max_views=max_views,
                          texture_size=texture_size, options=options, progress=progress,
-                         overwrite=overwrite).path
+                         scheduler=scheduler, workers=workers, overwrite=overwrite).path

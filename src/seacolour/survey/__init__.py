@@ -4,6 +4,7 @@ from seacolour.survey.contract import Survey, SurveyItem, discover_survey, load_
 from seacolour.survey.io import (
     ImageOptions,
     SurveyError,
+    UnreadableFileError,
     read_image,
     read_range,
     write_float_tiff,
@@ -16,6 +17,7 @@ __all__ = [
     "Survey",
     "SurveyError",
     "SurveyItem",
+    "UnreadableFileError",
     "discover_survey",
     "load_item",
     "read_image",

@@ -43,6 +43,14 @@ class SurveyError(ValueError):
     """A survey file or folder that breaks the contract; the message names the path."""
 
 
+class UnreadableFileError(SurveyError):
+    """A file that cannot be decoded at all: corrupt, truncated, empty or unreadable.
+
+    Survey-wide passes may skip such an image (with a warning) where a file that decodes
+    but breaks the contract (wrong size, dtype, channels) is always an error.
+    """
+
+
 @dataclass(frozen=True)
 class ImageOptions:
     """How to turn stored pixel values into linear intensities in [0, 1].
@@ -85,19 +93,19 @@ def _decode(path: Path) -> np.ndarray:
     try:
         data = path.read_bytes()
     except OSError as exc:
-        raise SurveyError(f"{path}: cannot read file ({exc.strerror or exc})") from None
+        raise UnreadableFileError(f"{path}: cannot read file ({exc.strerror or exc})") from None
     if not data:
-        raise SurveyError(f"{path}: file is empty")
+        raise UnreadableFileError(f"{path}: file is empty")
     if suffix in (".tif", ".tiff"):
         return _decode_tiff(path)
     if suffix == ".png" and not _png_complete(data):
-        raise SurveyError(f"{path}: corrupt or truncated PNG")
+        raise UnreadableFileError(f"{path}: corrupt or truncated PNG")
     if suffix in (".jpg", ".jpeg") and not data.rstrip(b"\0").endswith(b"\xff\xd9"):
-        raise SurveyError(f"{path}: corrupt or truncated JPEG")
+        raise UnreadableFileError(f"{path}: corrupt or truncated JPEG")
     cv2 = _cv2()
     arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if arr is None:
-        raise SurveyError(f"{path}: corrupt or unreadable {suffix[1:].upper()} file")
+        raise UnreadableFileError(f"{path}: corrupt or unreadable {suffix[1:].upper()} file")
     if arr.ndim == 3 and arr.shape[2] in (3, 4):
         arr = arr[..., 2::-1] if arr.shape[2] == 3 else arr[..., [2, 1, 0, 3]]
     return arr
@@ -115,7 +123,7 @@ def _decode_tiff(path: Path) -> np.ndarray:
     try:
         return np.asarray(tifffile.imread(path))
     except Exception as exc:  # tifffile raises many types for broken files
-        raise SurveyError(f"{path}: corrupt or unreadable TIFF ({exc})") from None
+        raise UnreadableFileError(f"{path}: corrupt or unreadable TIFF ({exc})") from None
 
 
 def read_image(path: str | os.PathLike, options: ImageOptions | None = None) -> np.ndarray:
@@ -232,7 +240,7 @@ def read_range(path: str | os.PathLike) -> np.ndarray:
         try:
             arr = np.load(path, allow_pickle=False)
         except Exception as exc:  # ValueError, EOFError, UnpicklingError, ...
-            raise SurveyError(f"{path}: corrupt or unreadable .npy file ({exc})") from None
+            raise UnreadableFileError(f"{path}: corrupt or unreadable .npy file ({exc})") from None
     else:
         arr = _read_exr(path)
     if arr.ndim == 3 and arr.shape[2] == 1:
@@ -263,7 +271,7 @@ def _read_exr(path: Path) -> np.ndarray:
             if len(names) == 1:
                 return np.asarray(channels[names[0]].pixels)
     except Exception as exc:
-        raise SurveyError(f"{path}: corrupt or unreadable EXR file ({exc})") from None
+        raise UnreadableFileError(f"{path}: corrupt or unreadable EXR file ({exc})") from None
     raise SurveyError(f"{path}: EXR has channels {names}; expected one, or one named Z, R or Y")
 
 

@@ -1,0 +1,266 @@
+"""Where per-image work runs: a local pool, one of Dask's schedulers, or a Dask cluster.
+
+Every stage that loops over images (``ranges``, the statistics pass of ``fit``, ``correct``,
+``texture``) and the per-pixel fit hand their work to a :class:`Scheduler` as a list of
+*jobs* (an image, a chunk of images, a band of pixel rows). Two patterns cover them all:
+
+* :meth:`Scheduler.map`: one result per job, in job order (corrected images, range maps);
+* :meth:`Scheduler.reduce`: partial results (statistics of a chunk of images, a texture
+  reservoir of a chunk of views) combined by a fixed tree of pairwise-ordered merges, so
+  only partial results travel, never images, and memory stays flat in the number of jobs.
+
+Results do not depend on the scheduler or the number of workers: the jobs (and the chunks
+of images inside them) are fixed by the data alone, and the merge tree is fixed by the
+number of jobs, so every scheduler does the same floating-point operations in the same
+order. The serial path (``synchronous``) is therefore bit for bit the same as a cluster's.
+
+Schedulers (``spec``):
+
+``local`` (default)
+    Dask's threaded scheduler with :func:`default_workers` threads: the decoders and the
+    numba kernels release the GIL, so threads overlap reading one image with computing on
+    another without copying anything.
+``synchronous``
+    Everything in the calling thread (debugging, profiling, the serial reference).
+``threads`` / ``processes``
+    Dask's local threaded or multiprocessing scheduler with ``workers`` workers.
+``tcp://HOST:PORT``
+    An existing ``distributed`` scheduler. Tasks that die with a worker are recomputed
+    elsewhere by Dask; partial statistics stay on the workers until merged.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import os
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from seacolour.progress import Progress
+
+__all__ = ["SCHEDULERS", "Scheduler", "chunks", "default_workers", "job_chunks"]
+
+SCHEDULERS = ("local", "synchronous", "threads", "processes")
+_SPLIT_EVERY = 4
+
+
+def default_workers() -> int:
+    """Workers of the local pool: the machine's cores, at most 4."""
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+def job_chunks(n: int, least: int = 8, most: int = 64) -> list[range]:
+    """``range(n)`` cut into at most ``most`` consecutive jobs of at least ``least`` items.
+
+    Fixed by ``n`` alone (never by the workers), so a reduction over the jobs does the same
+    operations in the same order on every scheduler.
+    """
+    return chunks(n, max(least, -(-n // most)))
+
+
+def chunks(n: int, size: int) -> list[range]:
+    """``range(n)`` cut into consecutive chunks of ``size`` (the last one shorter)."""
+    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+        raise ValueError(f"size must be a positive integer, got {size!r}")
+    return [range(start, min(start + size, n)) for start in range(0, n, size)]
+
+
+@dataclass
+class Scheduler:
+    """A place to run jobs; build with :meth:`of`, use as a context manager.
+
+    Attributes
+    ----------
+    spec : str
+        One of :data:`SCHEDULERS` or a ``tcp://HOST:PORT`` address.
+    workers : int
+        Local workers (threads or processes); the cluster decides for an address.
+    """
+
+    spec: str = "local"
+    workers: int = field(default_factory=default_workers)
+    _client: Any = field(default=None, repr=False)
+
+    @classmethod
+    def of(cls, spec: str | Scheduler | None = None, workers: int | None = None
+           ) -> Scheduler:
+        """Validate a scheduler spec (``None`` is ``local``); a Scheduler passes through.
+
+        Raises
+        ------
+        ValueError
+            An unknown spec, a malformed address or a bad number of workers.
+        """
+        if isinstance(spec, Scheduler):
+            return spec
+        spec = "local" if spec is None else spec
+        if not isinstance(spec, str) or not (spec in SCHEDULERS or _is_address(spec)):
+            raise ValueError(f"scheduler must be one of {', '.join(SCHEDULERS)} or a "
+                             f"tcp://HOST:PORT address, got {spec!r}")
+        if workers is None:
+            workers = default_workers()
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+        return cls(spec, 1 if spec == "synchronous" else workers)
+
+    @property
+    def distributed(self) -> bool:
+        """Whether jobs go to a ``distributed`` cluster."""
+        return _is_address(self.spec)
+
+    def __enter__(self) -> Scheduler:
+        if self.distributed and self._client is None:
+            from distributed import Client
+
+            try:
+                self._client = Client(self.spec, set_as_default=False, timeout="10s")
+            except (OSError, TimeoutError) as exc:
+                raise ValueError(f"scheduler {self.spec}: cannot connect ({exc})") from None
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+
+    # ----------------------------------------------------------------------------------
+    def map(self, func: Callable, jobs: Sequence, *, shared: tuple = (),
+            weights: Sequence[int] | None = None, progress: Progress | None = None) -> list:
+        """``[func(job, *shared) for job in jobs]``, run on the scheduler.
+
+        Parameters
+        ----------
+        func : callable
+            A module-level function (it is pickled for processes and clusters).
+        jobs : sequence
+            The per-job arguments.
+        shared : tuple
+            Arguments every job takes (sent to each worker once on a cluster).
+        weights : sequence of int, optional
+            Units of work per job for ``progress`` (default 1 each).
+        progress : callable, optional
+            ``progress(done, total)`` in units of ``weights`` as jobs finish.
+        """
+        return self._run(func, list(jobs), shared, None, weights, progress)
+
+    def reduce(self, func: Callable, jobs: Sequence, combine: Callable, *,
+               shared: tuple = (), weights: Sequence[int] | None = None,
+               progress: Progress | None = None) -> Any:
+        """``combine`` over ``func(job, *shared)`` of every job, by a fixed merge tree.
+
+        ``combine(a, b)`` must be associative; leaves are merged in job order, groups of
+        up to 4 at a time (``combine(combine(combine(p0, p1), p2), p3)``) level by level,
+        so the result is the same whatever the scheduler.
+        """
+        jobs = list(jobs)
+        if not jobs:
+            raise ValueError("jobs must not be empty")
+        return self._run(func, jobs, shared, combine, weights, progress)
+
+    # ----------------------------------------------------------------------------------
+    def _run(self, func, jobs, shared, combine, weights, progress):
+        weights = [1] * len(jobs) if weights is None else [int(w) for w in weights]
+        if len(weights) != len(jobs):
+            raise ValueError(f"weights must have one entry per job ({len(jobs)}), "
+                             f"got {len(weights)}")
+        if not jobs:
+            return []
+        if self.spec == "synchronous":
+            return _serial(func, jobs, shared, combine, weights, progress)
+        if self.distributed:
+            with self:
+                return _on_cluster(self._client, func, jobs, shared, combine, weights,
+                                   progress)
+        return _on_local(self.spec, self.workers, func, jobs, shared, combine, weights,
+                         progress)
+
+
+def _is_address(spec: object) -> bool:
+    if not isinstance(spec, str) or not spec.startswith("tcp://"):
+        return False
+    host, _, port = spec[len("tcp://"):].rpartition(":")
+    return bool(host) and port.isdigit()
+
+
+def _tree(nodes: list, combine: Callable) -> Any:
+    """Merge ``nodes`` level by level in groups of :data:`_SPLIT_EVERY`, in order."""
+    while len(nodes) > 1:
+        nodes = [functools.reduce(combine, nodes[i:i + _SPLIT_EVERY])
+                 for i in range(0, len(nodes), _SPLIT_EVERY)]
+    return nodes[0]
+
+
+class _Tally:
+    def __init__(self, weights: list[int], progress: Progress | None) -> None:
+        self.weights, self.progress = weights, progress
+        self.total, self.done = sum(weights), 0
+
+    def __call__(self, index: int) -> None:
+        self.done += self.weights[index]
+        if self.progress is not None:
+            self.progress(self.done, self.total)
+
+
+def _serial(func, jobs, shared, combine, weights, progress):
+    tally = _Tally(weights, progress)
+    results = []
+    for i, job in enumerate(jobs):
+        results.append(func(job, *shared))
+        tally(i)
+    return results if combine is None else _tree(results, combine)
+
+
+def _on_local(spec, workers, func, jobs, shared, combine, weights, progress):
+    import dask
+    from dask.callbacks import Callback
+
+    token = f"seacolour-{uuid.uuid4().hex}"
+    args = [dask.delayed(obj, name=f"{token}-shared-{k}") for k, obj in enumerate(shared)]
+    call = dask.delayed(func, pure=False)
+    leaves = [call(job, *args, dask_key_name=(token, i)) for i, job in enumerate(jobs)]
+    tally = _Tally(weights, progress)
+
+    class Report(Callback):
+        def _posttask(self, key, result, dsk, state, worker_id):  # noqa: D401
+            if isinstance(key, tuple) and key[0] == token:
+                tally(key[1])
+
+    if combine is None:
+        targets = leaves
+    else:
+        merge = dask.delayed(combine, pure=False)
+        counter = itertools.count()
+        targets = [_tree(leaves, lambda a, b: merge(
+            a, b, dask_key_name=f"{token}-merge-{next(counter)}"))]
+    scheduler = "threads" if spec == "local" else spec
+    with Report():
+        results = dask.compute(*targets, scheduler=scheduler, num_workers=workers,
+                               optimize_graph=False)
+    return list(results) if combine is None else results[0]
+
+
+def _on_cluster(client, func, jobs, shared, combine, weights, progress):
+    from distributed import as_completed
+
+    args = [client.scatter(obj, broadcast=True, hash=False) for obj in shared]
+    token = uuid.uuid4().hex
+    leaves = [client.submit(func, job, *args, key=f"seacolour-{token}-{i}", pure=False)
+              for i, job in enumerate(jobs)]
+    index = {f.key: i for i, f in enumerate(leaves)}
+    tally = _Tally(weights, progress)
+    if combine is None:
+        for future in as_completed(leaves, loop=client.loop):
+            tally(index[future.key])
+        return client.gather(leaves)
+    counter = itertools.count()
+    root = _tree(list(leaves), lambda a, b: client.submit(
+        combine, a, b, key=f"seacolour-{token}-merge-{next(counter)}", pure=False))
+    pending = as_completed(leaves, loop=client.loop)
+    del leaves  # the merge tree holds them; leaf results are freed once merged
+    for future in pending:
+        tally(index[future.key])
+        future.release()
+    return root.result()

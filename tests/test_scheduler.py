@@ -1,0 +1,138 @@
+"""Dask scheduling: every scheduler gives the serial result bit for bit, and survives faults."""
+
+import os
+import signal
+import threading
+
+import numpy as np
+import pytest
+
+from seacolour.model import load_model
+from seacolour.pipeline import correct_survey, fit_survey
+from seacolour.ranges import compute_ranges
+from seacolour.scheduler import SCHEDULERS, Scheduler, chunks, job_chunks
+from seacolour.texture import texture_model
+
+
+def test_specs_are_validated():
+    for bad in ("dask", "tcp://nohost", "tcp://:80", "", 3):
+        with pytest.raises(ValueError, match="scheduler must be one of"):
+            Scheduler.of(bad)
+    with pytest.raises(ValueError, match="workers must be an integer >= 1, got 0"):
+        Scheduler.of("threads", 0)
+    assert Scheduler.of("tcp://127.0.0.1:8786").distributed
+    assert Scheduler.of("synchronous", 3).workers == 1
+
+
+def test_job_chunks_depend_on_the_count_only():
+    assert [len(r) for r in chunks(10, 4)] == [4, 4, 2]
+    assert [len(r) for r in job_chunks(20)] == [8, 8, 4]
+    assert len(job_chunks(10_000)) == 64 and sum(map(len, job_chunks(10_000))) == 10_000
+
+
+def _word(job, prefix):
+    return f"{prefix}{job}"
+
+
+def _concat(a, b):  # associative, not commutative: any reordering shows
+    return a + b
+
+
+@pytest.mark.parametrize("spec", SCHEDULERS)
+def test_map_and_reduce_keep_job_order(spec):
+    scheduler = Scheduler.of(spec, 2)
+    jobs = list(range(11))
+    seen = []
+    assert scheduler.map(_word, jobs, shared=("x",), weights=[2] * 11,
+                         progress=lambda d, t: seen.append((d, t))) == [f"x{j}" for j in jobs]
+    assert seen[-1] == (22, 22) and len(seen) == 11
+    assert scheduler.reduce(_word, jobs, _concat, shared=("",)) == "012345678910"
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  host="127.0.0.1", dashboard_address=None) as local:
+        with distributed.Client(local, set_as_default=False) as client:
+            yield local.scheduler_address, client
+
+
+def _same_model(a, b):
+    for name in ("global_mean", "global_std", "pixel_mean", "pixel_std"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    for name in ("a_star", "b", "c", "sigma_r", "r2", "reason", "samples"):
+        np.testing.assert_array_equal(getattr(a.fit, name), getattr(b.fit, name))
+
+
+def _bytes(folder, pattern):
+    return {p.name: p.read_bytes() for p in sorted(folder.glob(pattern))}
+
+
+def test_cluster_results_equal_the_serial_path_bit_for_bit(sim_survey, tmp_path, cluster):
+    address, _ = cluster
+    survey = sim_survey.survey
+    models = {}
+    for spec in ("synchronous", "processes", address):
+        tag = "cluster" if spec == address else spec
+        models[tag] = fit_survey(survey, out=tmp_path / f"{tag}.npz", sample=None,
+                                 scheduler=spec, workers=2)
+    serial = load_model(models["synchronous"])
+    for tag in ("processes", "cluster"):
+        _same_model(serial, load_model(models[tag]))
+    outs = {}
+    for spec, tag in (("synchronous", "serial"), (address, "cluster")):
+        outs[tag] = tmp_path / f"out-{tag}"
+        correct_survey(survey, models["synchronous"], outs[tag], scheduler=spec)
+    assert _bytes(outs["serial"], "*.png") == _bytes(outs["cluster"], "*.png")
+    assert len(_bytes(outs["serial"], "*.png")) == 24
+    colours = [texture_model(survey, survey / "images", tmp_path / f"{tag}.ply",
+                             scheduler=spec).path.read_bytes()
+               for spec, tag in (("synchronous", "serial"), (address, "cluster"))]
+    assert colours[0] == colours[1]
+
+
+def test_cluster_range_maps_equal_the_serial_ones(sim_survey, tmp_path, cluster):
+    import shutil
+
+    address, _ = cluster
+    maps = {}
+    for spec, tag in (("synchronous", "serial"), (address, "cluster")):
+        copy = tmp_path / tag
+        shutil.copytree(sim_survey.survey, copy)
+        shutil.rmtree(copy / "ranges")
+        result = compute_ranges(copy, scheduler=spec)
+        assert len(result.written) == 24
+        maps[tag] = _bytes(copy / "ranges", "*.tif")
+    assert maps["serial"] == maps["cluster"]
+
+
+def _kill_one_worker(client):
+    pids = client.run(os.getpid)
+    os.kill(next(iter(pids.values())), signal.SIGKILL)
+
+
+@pytest.mark.parametrize("stage", ["fit", "correct"])
+def test_a_worker_killed_mid_run_changes_nothing(sim_survey, tmp_path, cluster, stage):
+    address, client = cluster
+    survey = sim_survey.survey
+    reference = fit_survey(survey, out=tmp_path / "ref.npz", sample=None,
+                           scheduler="synchronous")
+    killed = threading.Event()
+
+    def kill_once(done, total):
+        if not killed.is_set():
+            killed.set()
+            _kill_one_worker(client)
+
+    if stage == "fit":
+        model = fit_survey(survey, out=tmp_path / "m.npz", sample=None, scheduler=address,
+                           progress=kill_once)
+        _same_model(load_model(reference), load_model(model))
+    else:
+        correct_survey(survey, reference, tmp_path / "serial", scheduler="synchronous")
+        correct_survey(survey, reference, tmp_path / "killed", scheduler=address,
+                       progress=kill_once)
+        assert _bytes(tmp_path / "serial", "*.png") == _bytes(tmp_path / "killed", "*.png")
+    assert killed.is_set()
+    client.wait_for_workers(2, timeout=60)  # the nanny restarts it for the next test
