@@ -30,3 +30,24 @@ def sim_survey_eq7(tmp_path_factory) -> SimulationResult:
     """
     out = tmp_path_factory.mktemp("sim_eq7") / "survey"
     return simulate_survey(out, preset="eq7", n_images=SIM_N_IMAGES, size=SIM_SIZE, seed=0)
+
+
+@pytest.fixture
+def make_tiny_survey():
+    """Factory for a flat grey survey without SfM: ``make_tiny_survey(root, sizes, ranges)``.
+
+    Writes ``images/s<k>.png`` (value 0.25) of the given ``(width, height)`` sizes and, with
+    ``ranges``, ``ranges/s<k>.tif`` (2.0 m everywhere); returns ``root``.
+    """
+    import numpy as np
+
+    from seacolour.survey import write_image, write_range
+
+    def make(root, sizes=((8, 6), (8, 6)), ranges=True):
+        for k, (w, h) in enumerate(sizes):
+            write_image(root / "images" / f"s{k}.png", np.full((h, w, 3), 0.25))
+            if ranges:
+                write_range(root / "ranges" / f"s{k}.tif", np.full((h, w), 2.0))
+        return root
+
+    return make

@@ -708,6 +708,7 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
     from seacolour.sfm.model import read_model
     from seacolour.survey.contract import discover_survey
 
+    n_points = _check_count("n_points", n_points)
     survey = discover_survey(survey_root)
     if survey.sfm is None:
         raise SurveyError(f"{survey.root / 'sfm'}: no COLMAP model (images.txt or images.bin); "
@@ -717,6 +718,8 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
     if not images_dir.is_dir():
         raise SurveyError(f"{images_dir}: images folder does not exist")
     images = files_by_stem(images_dir, IMAGE_SUFFIXES)[0]
+    if not images:
+        raise SurveyError(f"{images_dir}: no images ({', '.join(IMAGE_SUFFIXES)})")
     views = [view for view in views if view.stem in images]
     if not views:
         raise SurveyError(f"{images_dir}: no image matches a view of the SfM model in "
@@ -754,7 +757,10 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
     rng = np.random.default_rng(seed)
     if survey.mesh is not None:
         vertices, faces = read_mesh(survey.mesh)
-        points, _ = sample_surface_points(vertices, faces, n_points, rng)
+        try:
+            points, _ = sample_surface_points(vertices, faces, n_points, rng)
+        except ValueError as exc:  # e.g. a mesh of degenerate triangles only
+            raise SurveyError(f"{survey.mesh}: cannot sample surface points ({exc})") from None
     else:
         def load_and_step(view: View) -> np.ndarray | None:
             ranges = load_ranges(view)

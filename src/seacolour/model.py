@@ -147,6 +147,12 @@ def load_model(path: str | os.PathLike,
     try:
         # Our own handle: np.load leaks the one it opens when the archive is corrupt.
         with open(path, "rb") as fh:
+            # np.load takes anything that is neither .npz nor .npy for a pickle and says
+            # so ("contains pickled (object) data"), which misleads about a text file or
+            # an image passed by mistake: an .npz is a zip archive, so check its signature.
+            if fh.read(4) not in (b"PK\x03\x04", b"PK\x05\x06"):
+                raise ValueError("not an .npz archive")
+            fh.seek(0)
             npz = np.load(fh, allow_pickle=False)
             if not isinstance(npz, np.lib.npyio.NpzFile):
                 raise ValueError("not an .npz archive")

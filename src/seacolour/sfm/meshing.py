@@ -275,7 +275,8 @@ def build_mesh(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | None 
     from seacolour.survey.io import SurveyError
 
     if method not in MESH_METHODS:
-        raise ValueError(f"method must be one of {', '.join(MESH_METHODS)}, got {method!r}")
+        raise ValueError(f"build_mesh method must be one of {', '.join(MESH_METHODS)}, "
+                         f"got {method!r}")
     root = Path(survey_root)
     sfm_dir = Path(sfm) if sfm is not None else root / "sfm"
     path = Path(out) if out is not None else root / "mesh.ply"

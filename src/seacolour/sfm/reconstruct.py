@@ -362,7 +362,22 @@ def _intrinsics(intrinsics, camera_model: str, size: tuple[int, int]) -> Camera 
     if expected != len(camera.params):
         raise ValueError(f"intrinsics: camera model {camera.model} takes {expected} "
                          f"parameters, got {len(camera.params)}")
+    _check_intrinsic_values(camera)
     return camera
+
+
+def _check_intrinsic_values(camera: Camera) -> None:
+    """Finite parameters and positive focal lengths, before COLMAP spends any time on them."""
+    import pycolmap
+
+    if not all(math.isfinite(p) for p in camera.params):
+        raise ValueError(f"intrinsics: parameters of {camera.model} must be finite, got "
+                         f"{list(camera.params)}")
+    probe = pycolmap.Camera.create_from_model_name(1, camera.model, 1.0, 2, 2)
+    focal = [camera.params[i] for i in probe.focal_length_idxs()]
+    if not all(f > 0 for f in focal):
+        raise ValueError(f"intrinsics: focal length of {camera.model} must be positive, got "
+                         f"{', '.join(f'{f:g}' for f in focal)}")
 
 
 def _n_params(model: str) -> int:
@@ -532,6 +547,9 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "sequential",
 
     if mesh is not None and mesh not in MESH_METHODS:
         raise ValueError(f"mesh must be one of {', '.join(MESH_METHODS)} or None, got {mesh!r}")
+    if vocab_tree is not None and not Path(vocab_tree).is_file():
+        # COLMAP aborts the whole process (not an exception) on a missing vocabulary tree.
+        raise ValueError(f"{vocab_tree}: no such vocabulary tree file")
     sfm_dir = survey.root / "sfm"
     mesh_path = survey.root / "mesh.ply"
     if not overwrite:
