@@ -56,6 +56,28 @@ def test_inputs_untouched_and_outputs_refused_without_overwrite(survey, tmp_path
     assert [Path(n).suffix for n in names[1:]] == [".jpg"] * 24
 
 
+def test_unreadable_images_are_skipped_counted_and_strict_refuses(survey, tmp_path):
+    import shutil
+
+    from seacolour.journal import read_skipped
+    from seacolour.pipeline import JOURNAL
+    from seacolour.survey import UnreadableFileError
+
+    copy = tmp_path / "s"
+    shutil.copytree(survey, copy)
+    bad = copy / "images" / "img_0011.png"
+    bad.write_bytes(bad.read_bytes()[:500])
+    with pytest.raises(UnreadableFileError, match=r"img_0011\.png: corrupt or truncated PNG"):
+        fit_survey(copy, out=tmp_path / "strict.npz", grid=8, sample=None, strict=True)
+    assert not (tmp_path / "strict.npz").exists()
+    params = load_model(fit_survey(copy, out=tmp_path / "m.npz", grid=8, sample=None))
+    assert params.survey["images_used"] == 23 and params.samples["images"] == 23
+    assert params.survey["skipped"] == [f"{bad}: corrupt or truncated PNG"]
+    result = correct_survey(copy, tmp_path / "m.npz", tmp_path / "out")
+    assert len(result.written) == 23 and not (tmp_path / "out" / "img_0011.png").exists()
+    assert result.skipped == read_skipped(tmp_path / "out" / JOURNAL) == params.survey["skipped"]
+
+
 def test_default_model_location_and_survey_description(survey, tmp_path):
     import shutil
 

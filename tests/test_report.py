@@ -189,6 +189,23 @@ def test_fit_diagnostics_and_provenance(report, run):
     assert f"{lo:.3f} / {median:.3f} / {hi:.3f}" in text
 
 
+def test_unreadable_images_skipped_by_fit_and_correct_are_listed(report, run, tmp_path):
+    from seacolour.journal import Journal
+    from seacolour.model import load_model, save_model
+    from seacolour.pipeline import JOURNAL
+
+    assert "Unreadable images skipped: 0" in report.read_text()
+    light = _light_run(run, tmp_path / "run")
+    params = load_model(light / "model.npz")
+    save_model(light / "model.npz", params,
+               survey={**params.survey, "skipped": ["images/img_0007.png: corrupt PNG"]})
+    Journal(light / "images" / JOURNAL, "job").finish(["images/img_0009.png: file is empty"])
+    text = write_report(light, tmp_path / "rep").read_text()
+    assert "Unreadable images skipped: 2" in text
+    assert "<b>fit (statistics)</b>: images/img_0007.png: corrupt PNG" in text
+    assert "<b>correct</b>: images/img_0009.png: file is empty" in text
+
+
 def test_refuses_to_overwrite_and_replaces_with_overwrite(run, tmp_path):
     out = tmp_path / "rep"
     index = write_report(run, out, command="first")

@@ -361,6 +361,17 @@ def _fit_diagnostics(summary: dict, model_path: Path) -> str:
                      f"{_fmt(survey['images_used'])} of {_fmt(survey['images'])}"))
     parts = [f'<p class="lead">From <code>{_e(model_path.name)}</code> '
              "(<code>seacolour inspect</code> shows the same).</p>", _kv_table(rows, "fit")]
+    from seacolour.journal import read_skipped
+    from seacolour.pipeline import JOURNAL
+
+    skipped = {"fit (statistics)": list(survey.get("skipped") or []),
+               "correct": read_skipped(model_path.parent / "images" / JOURNAL)}
+    skipped_rows = "\n".join(f'<li><b>{_e(stage)}</b>: {_e(message)}</li>'
+                              for stage, messages in skipped.items() for message in messages)
+    count = sum(len(m) for m in skipped.values())
+    parts.append(f'<h3>Unreadable images skipped: {count}</h3>'
+                 + (f'<ul class="skipped">{skipped_rows}</ul>' if count else
+                    '<p class="caption">Every image could be read.</p>'))
 
     fallbacks = summary.get("fallbacks")
     if isinstance(fallbacks, dict) and fallbacks:
