@@ -33,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from seacolour.pipeline import correct_survey, default_workers, fit_survey
+from seacolour.pipeline import correct_survey, fit_survey
+from seacolour.scheduler import default_workers
 from seacolour.simulate import simulate_survey
 from seacolour.survey import discover_survey, load_item, write_image
 
@@ -127,7 +128,7 @@ def quality(survey: Path, n: int, variants: list[tuple[str, int, int | None]],
             model = fit_survey(part, out=Path(tmp) / f"{name}.npz", grid=grid, sample=sample,
                                workers=1 if grid == 1 else workers)
             fit_s = time.perf_counter() - start
-            out = correct_survey(part, model, Path(tmp) / name, workers=workers)[0].parent
+            out = correct_survey(part, model, Path(tmp) / name, workers=workers).written[0].parent
             index = evaluate_survey(part, out)["inconsistency_index"]["mean"]
             rows.append((name, fit_s, index))
             shutil.rmtree(out)

@@ -654,12 +654,7 @@ def check_values(root, model):
             refused(["check", root, "--bayer", "RGGX"], "bayer must be one of RGGB")]
 
 
-def _case(func, xfail: str | None = None):
-    marks = [pytest.mark.xfail(strict=True, reason=xfail)] if xfail else []
-    return pytest.param(func, id=func.__name__, marks=marks)
-
-
-CASES = [_case(func) for func in (
+CASES = [pytest.param(func, id=func.__name__) for func in (
     image_1bit_grey_png, image_grey_png_in_rgb_survey, image_uint32_tiff, image_int32_tiff,
     image_int16_tiff, image_bool_rgb_tiff, image_float64_above_one, image_float32_nan,
     image_two_channels,
@@ -676,19 +671,8 @@ CASES = [_case(func) for func in (
     mesh_without_faces_ranges, mesh_without_faces, mesh_of_zero_area, mesh_option_missing,
     simulate_values, fit_values, correct_values, run_values, ranges_values, sfm_values,
     texture_values, consistency_values, evaluate_values, check_values,
-)] + [
-    _case(range_unknown_everywhere_fit, xfail=(
-        "pipeline.survey_stats hands the range maps to stats.range_bin_edges, whose "
-        "'range_maps hold no known (finite, positive) range' names no file; it also fails "
-        "--mode pixel/greyworld, which need no ranges")),
-    _case(range_other_size_correct, xfail=(
-        "pipeline.correct_survey reads the range maps only in the per-image jobs, after "
-        "OUT/ (and its .seacolour-correct.json journal) is created and earlier images may "
-        "already be corrected")),
-    _case(run_format, xfail=(
-        "pipeline.run_survey checks fmt only in correct_survey, after _fit has written "
-        "OUT/model.npz")),
-]
+    range_unknown_everywhere_fit, range_other_size_correct, run_format,
+)]
 
 
 @pytest.mark.parametrize("case", CASES)

@@ -43,7 +43,7 @@ from seacolour.survey import (
     load_item,
     read_range,
 )
-from seacolour.survey.io import IMAGE_FORMATS, read_image, write_image
+from seacolour.survey.io import IMAGE_FORMATS, image_size, range_size, read_image, write_image
 
 log = logging.getLogger(__name__)
 
@@ -191,7 +191,7 @@ def survey_stats(items: Sequence[SurveyItem], *, bins: int = DEFAULT_BINS,
             except UnreadableFileError:
                 if strict:
                     raise
-        if maps:
+        if maps and any(np.isfinite(m).any() for m in maps):
             edges = range_bin_edges(maps)
             if bins != len(edges) - 1:
                 edges = np.linspace(edges[0], edges[-1], bins + 1)
@@ -286,6 +286,9 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
                             strict=strict, progress=progress)
     _warn_skipped(gathered.skipped, "fit")
     stats = gathered.stats
+    if mode == "attenuation" and not stats.bin_count.any():
+        raise SurveyError(f"{found.root / 'ranges'}: no known range (finite, > 0) in any "
+                          "range map; mode 'attenuation' needs them (or use --mode pixel)")
     fit = (fit_attenuation(stats, mapper=lambda func, jobs: scheduler.map(func, jobs))
            if mode == "attenuation" else None)
     from seacolour.ranges import read_ranges_summary
@@ -380,6 +383,7 @@ def correct_survey(survey: str | os.PathLike, model: str | os.PathLike | Correct
     else:
         params = load_model(model, expect_size=size)
         digest = file_digest(model)
+    _preflight(found.items, size)
     job = fingerprint({"stage": "correct", "model": digest, "fmt": fmt,
                        "options": repr(options), "survey": str(found.root.resolve()),
                        "images": [item.image.name for item in found.items]})
@@ -417,6 +421,19 @@ class CorrectResult:
 
     written: list[Path]
     skipped: list[str] = field(default_factory=list)
+
+
+def _preflight(items: Sequence[SurveyItem], size: tuple[int, int]) -> None:
+    """Refuse, before any output, images and range maps whose headers give another size."""
+    for item in items:
+        found = image_size(item.image)
+        if found is not None and found != (size[1], size[0]):
+            raise SurveyError(f"{item.image}: image is {found[0]}x{found[1]} but the survey's "
+                              f"images are {size[1]}x{size[0]}")
+        found = None if item.range is None else range_size(item.range)
+        if found is not None and found != (size[1], size[0]):
+            raise SurveyError(f"{item.range}: range map is {found[0]}x{found[1]} but image "
+                              f"{item.image.name} is {size[1]}x{size[0]}")
 
 
 def _correct_job(job: tuple[SurveyItem, Path], params: CorrectionParams,
@@ -519,6 +536,8 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
     def bar(stage: str) -> Progress | None:
         return progress(stage) if progress is not None else None
 
+    if fmt not in IMAGE_FORMATS:
+        raise ValueError(f"fmt must be one of {', '.join(IMAGE_FORMATS)}, got {fmt!r}")
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise ValueError(f"{out} exists and is not empty; pass overwrite=True (--overwrite)")

@@ -70,6 +70,7 @@ from seacolour.survey.io import (
     IMAGE_SUFFIXES,
     RANGE_SUFFIXES,
     SurveyError,
+    image_size,
     read_range,
     write_bytes_atomic,
     write_range,
@@ -744,45 +745,6 @@ def image_stem(name: str) -> str:
     return base[: -len(suffix)] if suffix.lower() in IMAGE_SUFFIXES else base
 
 
-def _image_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) of an image from its header; None if it cannot be told cheaply."""
-    suffix = path.suffix.lower()
-    try:
-        if suffix == ".png":
-            with open(path, "rb") as f:
-                head = f.read(24)
-            if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-                return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-        elif suffix in (".tif", ".tiff"):
-            import tifffile
-
-            with tifffile.TiffFile(path) as tif:
-                page = tif.pages[0]
-                return int(page.imagewidth), int(page.imagelength)
-        elif suffix in (".jpg", ".jpeg"):
-            return _jpeg_size(path.read_bytes())
-    except Exception:  # unreadable here: the image reader will report it properly
-        return None
-    return None
-
-
-def _jpeg_size(data: bytes) -> tuple[int, int] | None:
-    i = 2
-    while i + 9 < len(data):
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
-            continue
-        length = int.from_bytes(data[i + 2:i + 4], "big")
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7],
-                                                                             "big")
-        i += 2 + length
-    return None
-
-
 def _check_positive(name: str, value: float) -> float:
     try:
         value = float(value)
@@ -937,7 +899,7 @@ def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | N
 
     matched, not_in_survey = _match_survey(frames[0][1], survey, model_path)
     for view, item in matched.values():
-        size = _image_size(item.image)
+        size = image_size(item.image)
         if size is not None and size != (view.camera.width, view.camera.height):
             raise SurveyError(f"{item.image}: image is {size[0]}x{size[1]} but its camera in "
                               f"{model_path} is {view.camera.width}x{view.camera.height}")

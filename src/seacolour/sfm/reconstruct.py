@@ -392,12 +392,12 @@ def _n_params(model: str) -> int:
 
 
 def _survey_images(survey) -> tuple[list[str], tuple[int, int]]:
-    from seacolour.ranges import _image_size
+    from seacolour.survey.io import image_size
 
     names = [item.image.name for item in survey.items]
     sizes: dict[tuple[int, int], str] = {}
     for item in survey.items:
-        size = _image_size(item.image)
+        size = image_size(item.image)
         if size is None:
             from seacolour.survey.io import read_image
 

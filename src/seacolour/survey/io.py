@@ -201,6 +201,61 @@ def _normalise(path: Path, arr: np.ndarray, bit_depth: int | None) -> np.ndarray
                       "(expected 8- or 16-bit integers or float in [0, 1])")
 
 
+def image_size(path: str | os.PathLike) -> tuple[int, int] | None:
+    """``(width, height)`` of an image from its header; None if it cannot be told cheaply."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".png":
+            with open(path, "rb") as f:
+                head = f.read(24)
+            if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+                return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+        elif suffix in (".tif", ".tiff"):
+            import tifffile
+
+            with tifffile.TiffFile(path) as tif:
+                page = tif.pages[0]
+                return int(page.imagewidth), int(page.imagelength)
+        elif suffix in (".jpg", ".jpeg"):
+            return _jpeg_size(path.read_bytes())
+    except Exception:  # unreadable here: the image reader will report it properly
+        return None
+    return None
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    i = 2
+    while i + 9 < len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        length = int.from_bytes(data[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7],
+                                                                             "big")
+        i += 2 + length
+    return None
+
+
+def range_size(path: str | os.PathLike) -> tuple[int, int] | None:
+    """``(width, height)`` of a range map from its header; None if it cannot be told cheaply."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    try:
+        if suffix in (".tif", ".tiff"):
+            return image_size(path)
+        if suffix == ".npy":
+            shape = np.load(path, mmap_mode="r", allow_pickle=False).shape
+            return (int(shape[1]), int(shape[0])) if len(shape) >= 2 else None
+    except Exception:  # unreadable here: read_range will report it properly
+        return None
+    return None
+
+
 def srgb_to_linear(values: np.ndarray) -> np.ndarray:
     """Invert the sRGB transfer function (IEC 61966-2-1) on values in [0, 1]."""
     v = np.asarray(values, dtype=np.float32)
