@@ -11,7 +11,7 @@ reduced-size images (cached in ``benchmarks/.cache/``):
   statistics travel between workers, never images);
 * that the models of all runs are identical bit for bit.
 
-Each configuration runs in a fresh subprocess so that peak RSS (``ru_maxrss``) belongs to
+Each configuration runs in a fresh subprocess so that peak RSS (``VmHWM``) belongs to
 that configuration alone. Run: ``.venv/bin/python benchmarks/bench_scale.py``
 (``--n-images``, ``--size``; the first run simulates the survey, a few minutes).
 """
@@ -23,7 +23,6 @@ import hashlib
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import tempfile
@@ -38,7 +37,12 @@ DEFAULT_SIZE = (170, 128)
 
 
 def _peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    """This process's peak RSS (``VmHWM``; ``ru_maxrss`` would carry over the peak of the
+    process that forked it)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
 
 
 def one(survey: Path, n: int, workers: int) -> dict:

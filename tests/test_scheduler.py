@@ -6,6 +6,8 @@ import threading
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from seacolour.model import load_model
 from seacolour.pipeline import correct_survey, fit_survey
@@ -47,6 +49,14 @@ def test_map_and_reduce_keep_job_order(spec):
                          progress=lambda d, t: seen.append((d, t))) == [f"x{j}" for j in jobs]
     assert seen[-1] == (22, 22) and len(seen) == 11
     assert scheduler.reduce(_word, jobs, _concat, shared=("",)) == "012345678910"
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(1, 40), st.sampled_from(["synchronous", "threads"]))
+def test_reduce_is_the_ordered_fold_for_any_number_of_jobs(n, spec):
+    jobs = list(range(n))
+    assert Scheduler.of(spec, 2).reduce(_word, jobs, _concat, shared=(",",)) == \
+        "".join(f",{j}" for j in jobs)
 
 
 @pytest.fixture(scope="module")

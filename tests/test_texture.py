@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -354,3 +356,50 @@ def test_errors_name_the_file(plane, plane_survey, tmp_path):
     assert not (tmp_path / "m.ply").exists()
     with pytest.raises(ValueError, match="texture_size must be an integer from 16"):
         texture_survey(plane_survey, images, tmp_path / "m.obj", texture_size=2)
+
+
+def test_an_unreadable_image_is_skipped_unless_strict(sim_survey, tmp_path, caplog):
+    import logging
+    import shutil
+
+    from seacolour.survey import UnreadableFileError
+
+    copy = tmp_path / "s"
+    shutil.copytree(sim_survey.survey, copy)
+    bad = copy / "images" / "img_0010.png"
+    bad.write_bytes(bad.read_bytes()[:300])
+    with pytest.raises(UnreadableFileError, match=r"img_0010\.png: corrupt or truncated PNG"):
+        texture_model(copy, copy / "images", tmp_path / "strict.ply", strict=True)
+    assert not (tmp_path / "strict.ply").exists()
+    with caplog.at_level(logging.WARNING, logger="seacolour.texture"):
+        result = texture_model(copy, copy / "images", tmp_path / "m.ply")
+    assert result.images == 23
+    assert any("img_0010.png: corrupt or truncated PNG" in r.getMessage() for r in caplog.records)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 6), st.integers(0, 12), st.integers(0, 2**31 - 1))
+def test_merged_reservoirs_keep_what_one_stream_keeps(k, split, seed):
+    from seacolour.texture import _Reservoir
+
+    rng = np.random.default_rng(seed)
+    n, views = 5, 12
+    # Distinct weights: which sample a tie keeps is a matter of arrival order.
+    weights = rng.permutation(n * views).reshape(views, n).astype(np.float32) + 1
+    samples = rng.uniform(0, 1, (views, n, 3))
+    seen = rng.random((views, n)) < 0.7
+
+    def stream(rows):
+        reservoir = _Reservoir(n, k)
+        for v in rows:
+            index = np.flatnonzero(seen[v])
+            reservoir.add(index, samples[v, index], weights[v, index])
+        return reservoir
+
+    whole = stream(range(views))
+    merged = _Reservoir.merge(stream(range(split)), stream(range(split, views)))
+    np.testing.assert_array_equal(merged.views, whole.views)
+    for row in range(n):
+        kept = sorted(zip(whole.weight[row], map(tuple, whole.colour[row]), strict=True))
+        assert sorted(zip(merged.weight[row], map(tuple, merged.colour[row]),
+                          strict=True)) == kept

@@ -580,6 +580,7 @@ def texture(
                                            help="Best views kept per surface point.")] = 8,
     scheduler: SchedulerOpt = "local",
     workers: Workers = None,
+    strict: Strict = False,
     overwrite: Overwrite = False,
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
@@ -591,7 +592,8 @@ def texture(
     with progress_bar("texture") as bar:
         result = texture_model(survey, images, out, mesh=mesh, max_views=max_views,
                                options=image_options(bit_depth, bayer, srgb), progress=bar,
-                               scheduler=scheduler, workers=workers, overwrite=overwrite)
+                               scheduler=scheduler, workers=workers, strict=strict,
+                               overwrite=overwrite)
     if result.unseen:
         log.warning("%d of %d surface points are seen by no image (coloured black)",
                     result.unseen, result.points)

@@ -580,12 +580,13 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
         out / "metrics.json", (_json(result.metrics) + "\n").encode())
     if report:
         _report(result, found, folders, mode, options, Scheduler.of(scheduler, workers),
-                command, bar)
+                strict, command, bar)
     return result
 
 
 def _report(result: RunResult, found: Survey, folders: dict[str, Path], mode: str,
-            options: ImageOptions | None, scheduler: Scheduler, command: str | None,
+            options: ImageOptions | None, scheduler: Scheduler, strict: bool,
+            command: str | None,
             bar: Callable[[str], Progress | None]) -> None:
     """The run's plots, surface consistency maps, textured model and HTML report."""
     from seacolour.plots import make_plots
@@ -606,7 +607,8 @@ def _report(result: RunResult, found: Survey, folders: dict[str, Path], mode: st
         result.consistency = out / "consistency"
         result.texture = texture_survey(found.root, folders[mode],
                                         out / "texture" / "model.ply", overwrite=True,
-                                        scheduler=scheduler, progress=bar("texture"))
+                                        scheduler=scheduler, strict=strict,
+                                        progress=bar("texture"))
     result.report = write_report(out, out / "report", survey=found.root, command=command,
                                  overwrite=True, options=options)
 

@@ -60,6 +60,7 @@ corrections stay comparable. All files are written atomically.
 from __future__ import annotations
 
 import io
+import logging
 import math
 import os
 from collections.abc import Callable, Iterator, Sequence
@@ -80,6 +81,8 @@ from seacolour.sfm.mesh import check_mesh
 from seacolour.sfm.model import View
 from seacolour.survey.contract import Survey
 from seacolour.survey.io import ImageOptions, SurveyError, write_bytes_atomic
+
+log = logging.getLogger(__name__)
 
 DEFAULT_MAX_VIEWS = 8
 """Best-weighted views kept per surface point for the robust average."""
@@ -926,6 +929,9 @@ class SurveyImages:
     ranges : dict of str to Path
         Stem -> range map.
     options : ImageOptions or None
+    strict : bool
+        When False (default), a view whose image or range map cannot be decoded is skipped
+        (the loader returns None) with a warning naming the file.
     """
 
     survey: Survey
@@ -934,10 +940,11 @@ class SurveyImages:
     images: dict[str, Path]
     ranges: dict[str, Path]
     options: ImageOptions | None = None
+    strict: bool = False
 
     @classmethod
     def open(cls, survey_root: str | os.PathLike, images_dir: str | os.PathLike,
-             options: ImageOptions | None = None) -> SurveyImages:
+             options: ImageOptions | None = None, strict: bool = False) -> SurveyImages:
         """Match ``images_dir/<stem>.*`` to the views of the survey's SfM model.
 
         Raises
@@ -968,7 +975,7 @@ class SurveyImages:
         if not views:
             raise SurveyError(f"{survey.root / 'ranges'}: no range map for any image of "
                               f"{images_dir}; run `seacolour ranges` first")
-        return cls(survey, images_dir, views, images, ranges, options)
+        return cls(survey, images_dir, views, images, ranges, options, strict)
 
     def load_ranges(self, view: View) -> np.ndarray:
         """The view's range map, checked against its camera."""
@@ -994,9 +1001,18 @@ class SurveyImages:
                               f"camera is {shape[1]}x{shape[0]}")
         return image
 
-    def __call__(self, view: View) -> tuple[np.ndarray, np.ndarray]:
-        """The :data:`ImageLoader` of the set: ``(image, ranges)``."""
-        return self.load_image(view), self.load_ranges(view)
+    def __call__(self, view: View) -> tuple[np.ndarray, np.ndarray] | None:
+        """The :data:`ImageLoader` of the set: ``(image, ranges)``, or None to skip an
+        unreadable view (unless ``strict``)."""
+        from seacolour.survey.io import UnreadableFileError
+
+        try:
+            return self.load_image(view), self.load_ranges(view)
+        except UnreadableFileError as exc:
+            if self.strict:
+                raise
+            log.warning("texture: skipped an unreadable file: %s", exc)
+            return None
 
 
 def _texels_per_unit(views: Sequence[View], loader_ranges: Callable[[View], np.ndarray],
@@ -1025,7 +1041,7 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
                   max_views: int = DEFAULT_MAX_VIEWS, texture_size: int | None = None,
                   options: ImageOptions | None = None, progress: Progress | None = None,
                   scheduler: Scheduler | str | None = None, workers: int | None = None,
-                  overwrite: bool = False) -> TextureResult:
+                  strict: bool = False, overwrite: bool = False) -> TextureResult:
     """Texture the survey mesh with an image set, and say what was written.
 
     :func:`texture_survey` is the same, returning the model's path only. The number of
@@ -1059,6 +1075,9 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
         Where the chunks of images run (:mod:`seacolour.scheduler`; default ``local``).
     workers : int, optional
         Local workers.
+    strict : bool
+        Raise on an unreadable image or range map instead of skipping its view with a
+        warning (``TextureResult.images`` counts the views used).
     overwrite : bool
         Replace existing output files.
 
@@ -1087,7 +1106,7 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
                          f"got {texture_size!r}")
     check_new_files(files, overwrite)
     scheduler = Scheduler.of(scheduler, workers)
-    image_set = SurveyImages.open(survey, images_dir, options)
+    image_set = SurveyImages.open(survey, images_dir, options, strict)
     views = image_set.views
     mesh_path = Path(mesh) if mesh is not None else image_set.survey.mesh
     if mesh_path is None:
@@ -1145,7 +1164,7 @@ def texture_survey(survey: str | os.PathLike, images_dir: str | os.PathLike,
                    max_views: int = DEFAULT_MAX_VIEWS, texture_size: int | None = None,
                    options: ImageOptions | None = None, progress: Progress | None = None,
                    scheduler: Scheduler | str | None = None, workers: int | None = None,
-                   overwrite: bool = False) -> Path:
+                   strict: bool = False, overwrite: bool = False) -> Path:
     """Texture the survey mesh with an image set (the ``texture`` stage).
 
     Parameters and errors are those of :func:`texture_model`, which does the work and also
@@ -1158,4 +1177,5 @@ def texture_survey(survey: str | os.PathLike, images_dir: str | os.PathLike,
     """
     return texture_model(survey, images_dir, out, mesh=mesh, max_views=max_views,
                          texture_size=texture_size, options=options, progress=progress,
-                         scheduler=scheduler, workers=workers, overwrite=overwrite).path
+                         scheduler=scheduler, workers=workers, strict=strict,
+                         overwrite=overwrite).path
