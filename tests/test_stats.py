@@ -308,3 +308,15 @@ def test_memory_estimate():
 def test_edges_must_be_distances():
     with pytest.raises(ValueError, match="edges must be >= 0"):
         SurveyStats.empty(2, 2, [-1.0, 1.0, 2.0])
+
+
+def test_merge_in_place_adds_into_the_first():
+    rng = np.random.default_rng(9)
+    images = [rng.uniform(0, 1, (4, 5, 3)).astype(np.float32) for _ in range(4)]
+    ranges = [rng.uniform(1, 3, (4, 5)).astype(np.float32) for _ in range(4)]
+    a, b = gather(images[:2], ranges[:2]), gather(images[2:], ranges[2:])
+    expected = merge(a, b)
+    merged = merge(a, b, inplace=True)
+    assert merged is a and a.n_images == 4
+    for name in ("global_sum", "pixel_count", "pixel_sumsq", "bin_moments"):
+        np.testing.assert_array_equal(getattr(merged, name), getattr(expected, name))

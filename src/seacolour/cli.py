@@ -178,7 +178,9 @@ def _parse_size(text: str) -> tuple[int, int]:
 @handle_errors
 def simulate(
     out: Annotated[Path, typer.Argument(help="Survey folder to create.")],
-    preset: Annotated[str, typer.Option(help="Simulation preset (see docs).")] = "default",
+    preset: Annotated[str, typer.Option(
+        help="Simulation preset: default, eq7 (exactly Eq. 7) or biased (red crusts on "
+             "boulder tops).")] = "default",
     n_images: Annotated[int, typer.Option("--n-images", help="Number of images.")] = 200,
     size: Annotated[str, typer.Option(help="Rendered image size WIDTHxHEIGHT; the FOV is "
                                       "that of a 1360x1024 AUV camera.")] = "340x256",
@@ -436,7 +438,11 @@ def sfm_command(
 
 Mode = Annotated[str, typer.Option(
     help="greyworld: per channel (Eq. 8-14); pixel: per pixel (Eq. 15-17); attenuation: per "
-         "pixel and range (Eq. 18-22).")]
+         "pixel and range (Eq. 18-22); multiview: water, strobes and lighting calibrated from "
+         "surface points seen in several images (needs sfm/ and a mesh).")]
+RigOpt = Annotated[Path | None, typer.Option(
+    help="Mode multiview: strobe rig JSON (positions and axes in the camera frame); by "
+         "default a symmetric pair is fitted.")]
 TargetMean = Annotated[float, typer.Option("--target-mean", min=0.0, max=1.0,
                                            help="Desired mean of every channel.")]
 TargetStd = Annotated[float, typer.Option("--target-std", help="Desired standard deviation "
@@ -455,6 +461,7 @@ Overwrite = Annotated[bool, typer.Option(help="Replace existing outputs.")]
 def fit(
     survey: Annotated[Path, typer.Argument(help="Survey folder.")],
     mode: Mode = "attenuation",
+    rig: RigOpt = None,
     out: Annotated[Path | None, typer.Option(help="Model file (default: "
                                              "SURVEY/seacolour/model.npz).")] = None,
     target_mean: TargetMean = 0.5,
@@ -478,7 +485,7 @@ def fit(
         path = fit_survey(survey, mode=mode, out=out, target_mean=target_mean,
                           target_std=target_std, bins=bins, grid=grid, sample=sample or None,
                           seed=seed, options=image_options(bit_depth, bayer, srgb),
-                          scheduler=scheduler, workers=workers, strict=strict,
+                          scheduler=scheduler, workers=workers, strict=strict, rig=rig,
                           overwrite=overwrite, progress=bar)
     log.info("model written to %s (inspect it with `seacolour inspect %s`)", path, path)
 
@@ -520,6 +527,7 @@ def run(
     survey: Annotated[Path, typer.Argument(help="Survey folder.")],
     out: Annotated[Path, typer.Option(help="Run folder: model, corrected images, metrics.")],
     mode: Mode = "attenuation",
+    rig: RigOpt = None,
     compare: Annotated[bool, typer.Option(help="Also correct with the other modes (into "
                                           "OUT/compare/) and compare all in the metrics.")
                        ] = False,
@@ -552,7 +560,7 @@ def run(
                             grid=grid, sample=sample or None, seed=seed, truth=truth,
                             report=make_report, command=shlex.join(["seacolour", *sys.argv[1:]]),
                             options=image_options(bit_depth, bayer, srgb),
-                            scheduler=scheduler, workers=workers, strict=strict,
+                            scheduler=scheduler, workers=workers, strict=strict, rig=rig,
                             overwrite=overwrite, progress=stage)
     if result.metrics:
         _print_metrics(result.metrics)
@@ -687,6 +695,21 @@ def inspect(
         parts = ", ".join(f"{name} {count} ({100 * count / max(total, 1):.1f}%)"
                           for name, count in summary["fallbacks"].items())
         lines.append(f"fits per cell and channel: {parts}")
+    mv = summary.get("multiview")
+    if mv:
+        units = "1/m" if (summary["survey"] or {}).get("range_units", "metres") == "metres" \
+            else "1/model unit"
+        b = mv["attenuation"]
+        lines.append(f"multiview: water attenuation b R {b['R']:.4g}, G {b['G']:.4g}, "
+                     f"B {b['B']:.4g} {units}; backscatter "
+                     + ", ".join(f"{k} {v:.3g}" for k, v in mv["backscatter"].items()))
+        strobes = "; ".join("(" + ", ".join(f"{v:+.3f}" for v in st["position"]) + ")"
+                            for st in mv["rig"]["strobes"])
+        lines.append(f"  strobes ({'fitted' if mv['rig_fitted'] else 'given'}, camera frame): "
+                     f"{strobes}; beam cos^{mv['rig']['beam_exponent']:g}")
+        lines.append("  residual disagreement across views (log, robust): "
+                     + ", ".join(f"{k} {v:.3f}" for k, v in mv["residual"].items())
+                     + f"; {mv['points']} points, {mv['observations']} observations")
     survey = summary["survey"]
     if survey:
         lines.append(f"survey: {survey.get('root')} ({survey.get('images')} images, "

@@ -10,7 +10,10 @@ statistics with :func:`correction_params` (or load one with
   with ``m = sigma_y / sigma_x(d)``, ``n = mu_y - m mu_x(d)``, ``mu_x(d) = a* exp(-b d) + c``
   (Eq. 21) and ``sigma_x(d) = a* exp(-b d) sigma_R`` (Eq. 22, reflectance in units of its
   mean, see :mod:`seacolour.fit`). Pixels of unknown range, images without a range map
-  and pixels whose fit fell back use the per-pixel transform (Eq. 15).
+  and pixels whose fit fell back use the per-pixel transform (Eq. 15);
+* ``"multiview"`` - beyond the paper: the reflectance of a physical model calibrated from
+  cross-view correspondences (:mod:`seacolour.multiview`), balanced by grey world; pixels
+  of unknown range use the per-pixel transform.
 """
 
 from __future__ import annotations
@@ -28,12 +31,14 @@ from seacolour.fit import (
     fit_attenuation,
     upsample_fit,
 )
+from seacolour.multiview import MultiviewFit, correct_multiview
 from seacolour.stats import SurveyStats, check_ranges, global_moments, pixel_moments
 
-__all__ = ["MODES", "CorrectionParams", "correct_image", "correction_params"]
+__all__ = ["MODES", "PAPER_MODES", "CorrectionParams", "correct_image", "correction_params"]
 
-#: Correction modes, simplest first.
-MODES = ("greyworld", "pixel", "attenuation")
+#: Correction modes, simplest first: the paper's three, then ours.
+PAPER_MODES = ("greyworld", "pixel", "attenuation")
+MODES = (*PAPER_MODES, "multiview")
 
 
 @dataclass(frozen=True, eq=False)
@@ -42,7 +47,7 @@ class CorrectionParams:
 
     Parameters
     ----------
-    mode : {"greyworld", "pixel", "attenuation"}
+    mode : {"greyworld", "pixel", "attenuation", "multiview"}
         Which correction :func:`correct_image` applies.
     target_mean, target_std : float
         Desired mean ``mu_y`` and standard deviation ``sigma_y`` of every channel.
@@ -54,6 +59,8 @@ class CorrectionParams:
         ``(height, width, 3)`` per-pixel moments (Eq. 16-17), float32.
     fit : AttenuationFit, optional
         Attenuation parameters at grid resolution; required for mode ``"attenuation"``.
+    multiview : MultiviewFit, optional
+        The calibrated physical model; required for mode ``"multiview"``.
     samples : dict, optional
         Summary of the samples behind the parameters (see :func:`correction_params`).
     survey : dict, optional
@@ -78,6 +85,7 @@ class CorrectionParams:
     pixel_mean: np.ndarray
     pixel_std: np.ndarray
     fit: AttenuationFit | None = None
+    multiview: MultiviewFit | None = None
     samples: dict = field(default_factory=dict)
     survey: dict = field(default_factory=dict)
     a_star: np.ndarray | None = field(init=False, default=None, repr=False)
@@ -128,6 +136,14 @@ class CorrectionParams:
                                  f"{self.width}x{self.height}")
         elif self.mode == "attenuation":
             raise ValueError("mode 'attenuation' needs a fit (AttenuationFit)")
+        if self.multiview is not None:
+            if not isinstance(self.multiview, MultiviewFit):
+                raise ValueError(f"multiview must be a MultiviewFit, got "
+                                 f"{type(self.multiview).__name__}")
+            if (self.multiview.height, self.multiview.width) != (self.height, self.width):
+                raise ValueError("multiview fit is for another image size")
+        elif self.mode == "multiview":
+            raise ValueError("mode 'multiview' needs a multiview fit (MultiviewFit)")
         if fit is not None:
             h, w, g = self.height, self.width, fit.grid
             a_star, b, c, sigma_r = upsample_fit(fit)
@@ -163,7 +179,8 @@ def _summary(values: np.ndarray) -> dict:
 
 
 def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
-                      fit: AttenuationFit | None = None, target_mean: float = 0.5,
+                      fit: AttenuationFit | None = None,
+                      multiview: MultiviewFit | None = None, target_mean: float = 0.5,
                       target_std: float = 0.16, survey: dict | None = None,
                       fit_options: dict | None = None) -> CorrectionParams:
     """Correction parameters from survey statistics.
@@ -172,11 +189,13 @@ def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
     ----------
     stats : SurveyStats
         Accumulated statistics.
-    mode : {"greyworld", "pixel", "attenuation"}, optional
+    mode : {"greyworld", "pixel", "attenuation", "multiview"}, optional
         Correction to apply.
     fit : AttenuationFit, optional
         A fit of ``stats``; for mode ``"attenuation"`` without one, ``fit_attenuation(stats,
         **fit_options)`` is run.
+    multiview : MultiviewFit, optional
+        The calibrated model (required for mode ``"multiview"``).
     target_mean, target_std : float, optional
         Desired mean and standard deviation (the paper's 0.5 and 0.16).
     survey : dict, optional
@@ -218,7 +237,7 @@ def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
         mode=mode, target_mean=target_mean, target_std=target_std, height=stats.height,
         width=stats.width, global_mean=g_mean, global_std=g_std,
         pixel_mean=p_mean.astype(np.float32), pixel_std=p_std.astype(np.float32), fit=fit,
-        samples=samples, survey=dict(survey or {}))
+        multiview=multiview, samples=samples, survey=dict(survey or {}))
 
 
 @njit(cache=True, nogil=True)
@@ -270,9 +289,9 @@ _DUMMY_REASON = np.ones((1, 1, 3), dtype=np.uint8)
 
 
 def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: CorrectionParams,
-                  target_mean: float | None = None, target_std: float | None = None
-                  ) -> np.ndarray:
-    """Correct one image (Eq. 8, 15 or 18 by ``params.mode``).
+                  target_mean: float | None = None, target_std: float | None = None,
+                  rays: np.ndarray | None = None) -> np.ndarray:
+    """Correct one image (Eq. 8, 15 or 18, or the multiview model, by ``params.mode``).
 
     Parameters
     ----------
@@ -287,6 +306,10 @@ def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: Correcti
     target_mean, target_std : float, optional
         Override the desired mean and standard deviation carried by ``params``
         (default: the paper's 0.5 and 0.16 unless ``params`` says otherwise).
+    rays : numpy.ndarray, optional
+        ``(H, W, 3)`` unit camera-frame pixel rays of the image's camera; mode
+        ``"multiview"`` needs them (with the range map) to place each pixel's surface point.
+        Without them, or without a range map, it falls back to the per-pixel transform.
 
     Returns
     -------
@@ -315,6 +338,17 @@ def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: Correcti
     if params.mode == "greyworld":
         gain = sigma_y / params.global_std
         _correct_greyworld(image, gain, mu_y - gain * params.global_mean, out)
+        return out
+    if params.mode == "multiview" and ranges is not None and rays is not None:
+        rays = np.asarray(rays)
+        if rays.shape != (h, w, 3):
+            raise ValueError(f"rays must have shape {(h, w, 3)}, got {rays.shape}")
+        physical = correct_multiview(image, ranges, rays, params.multiview, mu_y, sigma_y)
+        _correct_pixelwise(image, _DUMMY_RANGES, False, _DUMMY_MAP, _DUMMY_MAP, _DUMMY_MAP,
+                           _DUMMY_MAP, _DUMMY_REASON, params.pixel_mean, params.pixel_std,
+                           0.0, 1.0, mu_y, sigma_y, STD_FLOOR, out)
+        known = np.isfinite(physical)
+        out[known] = np.clip(physical[known], 0.0, 1.0)
         return out
     use_range = params.mode == "attenuation" and ranges is not None
     if use_range:

@@ -487,6 +487,62 @@ def _fit_rows(job: tuple) -> tuple[np.ndarray, ...]:
     return tuple(out)
 
 
+_ROBUST_ITERATIONS = 3
+
+
+def _robust_fit(moments: np.ndarray, run) -> tuple[np.ndarray, ...]:
+    """``fit_attenuation(robust=True)``: stratified, Huber-reweighted fits per channel.
+
+    A bin's weight is its count times a factor; scaling all of a bin's moments by the factor
+    changes its weight and nothing else (means and variances are ratios of its moments).
+    """
+    n = moments[..., 0]
+    occupied = n > 0
+    cap = _row_median(np.where(occupied, n, np.nan))
+    stratified = np.where(occupied, np.minimum(n, np.nan_to_num(cap)) / np.maximum(n, 1), 0.0)
+
+    def reweighted(factor: np.ndarray) -> np.ndarray:
+        # Keep each cell's total count, so the min_count rule sees the real sample size.
+        total = (n * factor).sum(axis=1, keepdims=True)
+        scale = np.where(total > 0, n.sum(axis=1, keepdims=True) / np.maximum(total, 1e-300),
+                         0.0)
+        return moments * (factor * scale)[..., None]
+
+    out = run(reweighted(stratified))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = moments[..., 1] / n
+        v = np.maximum(moments[..., 2] / n - d * d, 0.0)
+    for _ in range(_ROBUST_ITERATIONS):
+        per_channel = []
+        for ch in range(3):
+            a, b, c = (o[:, ch:ch + 1] for o in out[:3])
+            with np.errstate(invalid="ignore", over="ignore"):
+                mu = a * np.exp(-b * d) * (1 + 0.5 * b * b * v) + c
+                res = np.abs(moments[..., 3 + ch] / n - mu)
+                res = np.where(occupied, res, np.nan)
+                scale = 1.4826 * _row_median(res)
+                huber = np.where(res > _HUBER * scale, _HUBER * scale / res, 1.0)
+            huber = np.where(occupied & np.isfinite(huber), huber, 0.0)
+            fitted = (out[5][:, ch] == FITTED)[:, None]
+            per_channel.append(run(reweighted(np.where(fitted, stratified * huber,
+                                                        stratified))))
+        out = tuple(np.stack([per_channel[ch][k][:, ch] for ch in range(3)], axis=1)
+                    for k in range(6))
+    return out
+
+
+_HUBER = 1.345
+
+
+def _row_median(values: np.ndarray) -> np.ndarray:
+    """``(n, 1)`` median of each row's finite values (NaN for a row without any)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # rows of empty cells: all NaN
+        return np.nanmedian(values, axis=1, keepdims=True)
+
+
 def _cell_moments(stats: SurveyStats) -> tuple[np.ndarray, np.ndarray]:
     """Pooled mean and std of each grid cell's pixels over all images (any range)."""
     s = stats.grid
@@ -510,8 +566,8 @@ def _cell_moments(stats: SurveyStats) -> tuple[np.ndarray, np.ndarray]:
 def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0, 5.0),
                     c_bounds: tuple[float, float] = (-1.0, 1.0), min_count: int = 30,
                     min_bins: int = 4, min_spread: float = 0.25, min_r2: float = 0.5,
-                    search_points: int = 16, mapper: Mapper | None = None,
-                    row_chunk: int = 16) -> AttenuationFit:
+                    search_points: int = 16, robust: bool = False,
+                    mapper: Mapper | None = None, row_chunk: int = 16) -> AttenuationFit:
     r"""Fit the attenuation model of Eq. 21-22 per grid cell and channel.
 
     For each cell and channel, the model :math:`\mu_x(d) = a^* e^{-b d} + c` (Eq. 21) is
@@ -576,6 +632,12 @@ def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0,
         Least R^2 of a fit whose b or c ends on a bound.
     search_points : int, optional
         Values of b in the coarse search (>= 3).
+    robust : bool, optional
+        Beyond the paper, for scenes that are not grey at every range (coloured material
+        concentrated at a biased range): range-stratified reweighting (each range bin's
+        weight capped at the cell's median bin count, so the ranges seen most often do not
+        dominate) and a Huber loss on the bin means (bins far off the cell's curve, e.g.
+        crusts seen from close, are downweighted), by iteratively reweighted fits.
     mapper : callable, optional
         ``mapper(func, jobs)`` returning ``[func(job) for job in jobs]`` in order, e.g. a
         :meth:`seacolour.scheduler.Scheduler.map`: the cells are then fitted in bands of
@@ -613,28 +675,30 @@ def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0,
     n_cells = hc * wc
     nb = stats.bins
     shape = (n_cells, 3)
-    out_a = np.zeros(shape)
-    out_b = np.zeros(shape)
-    out_c = np.zeros(shape)
-    out_sr = np.zeros(shape)
-    out_r2 = np.zeros(shape)
-    out_reason = np.zeros(shape, np.uint8)
     if isinstance(row_chunk, bool) or not isinstance(row_chunk, (int, np.integer)) \
             or row_chunk < 1:
         raise ValueError(f"row_chunk must be a positive integer, got {row_chunk!r}")
     kernel_args = (b_lo, b_hi, c_lo, c_hi, int(search_points), float(min_count),
                    int(min_bins), float(min_spread), float(min_r2))
     moments = stats.bin_moments.reshape(n_cells, nb, 9)
-    if mapper is None:
-        _fit_kernel(moments, *kernel_args, out_a, out_b, out_c, out_sr, out_r2, out_reason)
-    else:
+
+    def run(moments: np.ndarray) -> tuple[np.ndarray, ...]:
+        out = tuple(np.zeros(shape) for _ in range(5)) + (np.zeros(shape, np.uint8),)
+        if mapper is None:
+            _fit_kernel(moments, *kernel_args, *out)
+            return out
         bands = [slice(r * wc, min(r + int(row_chunk), hc) * wc)
                  for r in range(0, hc, int(row_chunk))]
         parts = mapper(_fit_rows, [(moments[band], *kernel_args) for band in bands])
         for band, part in zip(bands, parts, strict=True):
-            for whole, piece in zip((out_a, out_b, out_c, out_sr, out_r2, out_reason), part,
-                                    strict=True):
+            for whole, piece in zip(out, part, strict=True):
                 whole[band] = piece
+        return out
+
+    if robust:
+        out_a, out_b, out_c, out_sr, out_r2, out_reason = _robust_fit(moments, run)
+    else:
+        out_a, out_b, out_c, out_sr, out_r2, out_reason = run(moments)
 
     reason = out_reason.reshape(hc, wc, 3)
     fallback = reason != FITTED
@@ -651,7 +715,8 @@ def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0,
     diagnostics = {name: int((reason == code).sum()) for code, name in REASONS.items()}
     options = {"b_bounds": [b_lo, b_hi], "c_bounds": [c_lo, c_hi], "min_count": int(min_count),
                "min_bins": int(min_bins), "min_spread": float(min_spread),
-               "min_r2": float(min_r2), "search_points": int(search_points)}
+               "min_r2": float(min_r2), "search_points": int(search_points),
+               "robust": bool(robust)}
     return AttenuationFit(
         height=stats.height, width=stats.width, grid=stats.grid, edges=stats.edges.copy(),
         a_star=a_star.astype(np.float32), b=b.astype(np.float32), c=c.astype(np.float32),

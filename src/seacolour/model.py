@@ -8,13 +8,15 @@ A model file is a NumPy ``.npz`` archive, read with ``allow_pickle=False``. Its 
      "image_size": {"height": 1024, "width": 1360}, "grid": 4,
      "bin_edges": [1.5, ...],                      # metres, null without a fit
      "fit": {"options": {...}, "diagnostics": {"fitted": ..., ...}} | null,
+     "multiview": {"attenuation": [...], "backscatter": [...], "rig": {...}, ...} | null,
      "samples": {...}, "survey": {...},             # free-form survey description
      "arrays": {"pixel_mean": {"shape": [...], "dtype": "float32"}, ...}}
 
 The other entries are the arrays: ``global_mean``, ``global_std`` ``(3,)``; ``pixel_mean``,
 ``pixel_std`` ``(H, W, 3)``; with a fit, at grid resolution ``(Hc, Wc, 3)``: ``a_star``,
-``b``, ``c``, ``sigma_r``, ``r2``, ``reason`` and ``(Hc, Wc)`` ``fit_samples``. The
-full-resolution maps are interpolated again on load.
+``b``, ``c``, ``sigma_r``, ``r2``, ``reason`` and ``(Hc, Wc)`` ``fit_samples``; with a
+multiview calibration, ``(GY, GX, 3)`` ``illumination``. The full-resolution maps are
+interpolated again on load.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import numpy as np
 import seacolour
 from seacolour.correct import MODES, CorrectionParams
 from seacolour.fit import AttenuationFit
+from seacolour.multiview import MultiviewFit, Rig
 from seacolour.survey.io import write_bytes_atomic
 
 __all__ = ["FORMAT", "VERSION", "load_model", "model_summary", "save_model"]
@@ -67,6 +70,17 @@ def model_bytes(params: CorrectionParams, *, survey: dict | None = None) -> byte
             arrays[name] = getattr(fit, name)
         arrays["fit_samples"] = fit.samples
         fit_header = {"options": fit.options, "diagnostics": fit.diagnostics}
+    mv = params.multiview
+    mv_header = None
+    if mv is not None:
+        arrays["illumination"] = mv.illumination
+        mv_header = {"attenuation": mv.attenuation.tolist(),
+                     "backscatter": mv.backscatter.tolist(), "kappa": mv.kappa,
+                     "rig": mv.rig.to_dict(), "rig_fitted": mv.rig_fitted,
+                     "reflectance_mean": mv.reflectance_mean.tolist(),
+                     "reflectance_std": mv.reflectance_std.tolist(),
+                     "residual": mv.residual.tolist(), "observations": mv.n_observations,
+                     "points": mv.n_points}
     header = {
         "format": FORMAT,
         "version": VERSION,
@@ -77,6 +91,7 @@ def model_bytes(params: CorrectionParams, *, survey: dict | None = None) -> byte
         "grid": params.grid,
         "bin_edges": None if fit is None else [float(e) for e in fit.edges],
         "fit": _json_safe("fit options", fit_header),
+        "multiview": _json_safe("multiview", mv_header),
         "samples": _json_safe("samples", params.samples),
         "survey": _json_safe("survey", params.survey if survey is None else survey),
         "arrays": {name: {"shape": list(a.shape), "dtype": str(a.dtype)}
@@ -219,12 +234,24 @@ def _params_from(header: dict, arrays: dict[str, np.ndarray]) -> CorrectionParam
             samples=arrays["fit_samples"], options=dict(header["fit"]["options"]),
             diagnostics={str(k): int(v) for k, v in header["fit"]["diagnostics"].items()},
             **{name: arrays[name] for name in _FIT_ARRAYS})
+    multiview = None
+    mv = header.get("multiview")
+    if mv is not None:
+        multiview = MultiviewFit(
+            height=height, width=width, attenuation=np.array(mv["attenuation"]),
+            illumination=arrays["illumination"], backscatter=np.array(mv["backscatter"]),
+            kappa=float(mv["kappa"]), rig=Rig.from_dict(mv["rig"]),
+            rig_fitted=bool(mv["rig_fitted"]),
+            reflectance_mean=np.array(mv["reflectance_mean"]),
+            reflectance_std=np.array(mv["reflectance_std"]),
+            residual=np.array(mv["residual"]), n_observations=int(mv["observations"]),
+            n_points=int(mv["points"]))
     return CorrectionParams(
         mode=mode, target_mean=float(target["mean"]), target_std=float(target["std"]),
         height=height, width=width, global_mean=arrays["global_mean"],
         global_std=arrays["global_std"], pixel_mean=arrays["pixel_mean"],
-        pixel_std=arrays["pixel_std"], fit=fit, samples=dict(header.get("samples") or {}),
-        survey=dict(header.get("survey") or {}))
+        pixel_std=arrays["pixel_std"], fit=fit, multiview=multiview,
+        samples=dict(header.get("samples") or {}), survey=dict(header.get("survey") or {}))
 
 
 def model_summary(params: CorrectionParams) -> dict:
@@ -235,9 +262,10 @@ def model_summary(params: CorrectionParams) -> dict:
     dict
         ``mode``, ``target``, ``image_size``, ``grid``, ``bins`` and ``range`` (bin edges
         span), ``samples`` (images and samples per pixel / per cell), ``survey``,
-        ``fallbacks`` (reason -> number of (cell, channel) fits), and ``parameters``: per
+        ``fallbacks`` (reason -> number of (cell, channel) fits), ``parameters``: per
         channel the min / median / max of a*, b, c and sigma_R over fitted cells, and of the
-        per-pixel mean and std.
+        per-pixel mean and std; with a multiview calibration ``multiview``
+        (:meth:`seacolour.multiview.MultiviewFit.summary`).
     """
     channels = ("R", "G", "B")
 
@@ -268,4 +296,6 @@ def model_summary(params: CorrectionParams) -> dict:
         summary["fallbacks"] = dict(fit.diagnostics)
         for name in ("a_star", "b", "c", "sigma_r"):
             summary["parameters"][name] = spread(getattr(fit, name), fitted)
+    if params.multiview is not None:
+        summary["multiview"] = params.multiview.summary()
     return summary

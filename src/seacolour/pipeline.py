@@ -26,7 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
-from seacolour.correct import MODES, CorrectionParams, correct_image, correction_params
+from seacolour.correct import (
+    MODES,
+    PAPER_MODES,
+    CorrectionParams,
+    correct_image,
+    correction_params,
+)
 from seacolour.fit import check_target, fit_attenuation
 from seacolour.journal import Journal, file_digest, fingerprint
 from seacolour.model import load_model, save_model
@@ -117,38 +123,49 @@ class StatsPass:
     stats : SurveyStats
     skipped : list of str
         One message per image left out because it (or its range map) cannot be read.
+    observations : list
+        With an ``observer``, what it returned for each image, in survey order.
     """
 
     stats: SurveyStats
     skipped: list[str] = field(default_factory=list)
+    observations: list = field(default_factory=list)
 
 
 def _stats_job(items: Sequence[SurveyItem], size: tuple[int, int], edges: np.ndarray,
-               grid: int, options: ImageOptions | None, strict: bool) -> StatsPass:
+               grid: int, options: ImageOptions | None, strict: bool,
+               observer: Callable | None) -> StatsPass:
     part = StatsPass(SurveyStats.empty(size[0], size[1], edges, grid=grid))
     for item in items:
         loaded = _load(item, options, size, strict)
         if isinstance(loaded, str):
             part.skipped.append(loaded)
-        else:
-            accumulate(part.stats, *loaded)
+            continue
+        accumulate(part.stats, *loaded)
+        if observer is not None:
+            part.observations.append(observer(item.stem, *loaded))
     return part
 
 
 def _merge_passes(a: StatsPass, b: StatsPass) -> StatsPass:
-    return StatsPass(merge(a.stats, b.stats), a.skipped + b.skipped)
+    # In place: every partial feeds exactly one merge of the scheduler's tree, and a task
+    # that is rerun (a lost worker) recomputes its inputs, so nothing is counted twice.
+    return StatsPass(merge(a.stats, b.stats, inplace=True), a.skipped + b.skipped,
+                     a.observations + b.observations)
 
 
 def survey_stats(items: Sequence[SurveyItem], *, bins: int = DEFAULT_BINS,
                  grid: int = DEFAULT_GRID, options: ImageOptions | None = None,
                  scheduler: Scheduler | str | None = None, workers: int | None = None,
-                 strict: bool = False, progress: Progress | None = None) -> StatsPass:
+                 strict: bool = False, observer: Callable | None = None,
+                 progress: Progress | None = None) -> StatsPass:
     """One streaming statistics pass over survey images (memory independent of their number).
 
     The images are cut into jobs (:func:`~seacolour.scheduler.job_chunks`); each job
     accumulates its own :class:`~seacolour.stats.SurveyStats` and the partial statistics
-    are merged by the scheduler's fixed tree (:meth:`~seacolour.scheduler.Scheduler.reduce`),
-    so the result is bit for bit the same on every scheduler.
+    are merged in job order by a left fold on the workers
+    (:meth:`~seacolour.scheduler.Scheduler.reduce`), so the result is bit for bit the same
+    on every scheduler and about one partial per worker is alive at a time.
 
     Parameters
     ----------
@@ -166,6 +183,10 @@ def survey_stats(items: Sequence[SurveyItem], *, bins: int = DEFAULT_BINS,
         Local workers (default :func:`~seacolour.scheduler.default_workers`).
     strict : bool
         Raise on an image or range map that cannot be read, instead of skipping it.
+    observer : callable, optional
+        ``observer(stem, image, ranges)`` called on every image read (e.g. a
+        :class:`~seacolour.multiview.SurfaceObserver`): what it returns is collected in
+        ``observations``, so that a calibration needs no pass of its own.
     progress : callable, optional
         ``progress(done, total)`` in images, as jobs finish.
 
@@ -197,10 +218,14 @@ def survey_stats(items: Sequence[SurveyItem], *, bins: int = DEFAULT_BINS,
                 edges = np.linspace(edges[0], edges[-1], bins + 1)
     if edges is None:
         edges = np.linspace(0.0, 1.0, bins + 1)  # unused: no image has a range map
-    jobs = [[items[i] for i in job] for job in job_chunks(len(items))]
+    # Jobs of >= 32 images: each merge adds two full statistics (300 MB at 1360x1024).
+    jobs = [[items[i] for i in job] for job in job_chunks(len(items), least=32)]
+    # A left fold: each partial holds full-size statistics (300 MB at 1360x1024), and the
+    # fold keeps about one per worker alive whatever the number of images.
     result = scheduler.reduce(_stats_job, jobs, _merge_passes,
-                              shared=(size, edges, grid, options, bool(strict)),
-                              weights=[len(job) for job in jobs], progress=progress)
+                              shared=(size, edges, grid, options, bool(strict), observer),
+                              weights=[len(job) for job in jobs], progress=progress,
+                              split_every=None)
     if result.stats.n_images == 0:
         raise SurveyError(f"{items[0].image.parent}: none of the {len(items)} images can be "
                           f"read (first: {result.skipped[0]})")
@@ -218,17 +243,19 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "attenuation",
                sample: int | None = DEFAULT_SAMPLE, seed: int = 0,
                options: ImageOptions | None = None,
                scheduler: Scheduler | str | None = None, workers: int | None = None,
-               strict: bool = False, overwrite: bool = False,
-               progress: Progress | None = None) -> Path:
+               strict: bool = False, rig: str | os.PathLike | None = None,
+               overwrite: bool = False, progress: Progress | None = None) -> Path:
     """Fit a survey's correction model and write it (the ``fit`` stage).
 
     Parameters
     ----------
     survey : path-like
         Survey folder (the survey folder contract).
-    mode : {"greyworld", "pixel", "attenuation"}
-        Per-channel grey-world (Eq. 8-14), per-pixel grey-world (Eq. 15-17) or per-pixel
-        and range (Eq. 18-22).
+    mode : {"greyworld", "pixel", "attenuation", "multiview"}
+        Per-channel grey-world (Eq. 8-14), per-pixel grey-world (Eq. 15-17), per-pixel
+        and range (Eq. 18-22), or the physical model calibrated from cross-view
+        correspondences (:mod:`seacolour.multiview`; needs ``sfm/`` and a mesh; the same
+        single pass over the images gathers them).
     out : path-like, optional
         Model file; default ``SURVEY/seacolour/model.npz``.
     target_mean, target_std : float
@@ -252,6 +279,9 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "attenuation",
     strict : bool
         Raise on an unreadable image or range map instead of skipping it with a warning;
         skipped images are listed in the model (``survey.skipped``, see ``inspect``).
+    rig : path-like or Rig, optional
+        Mode ``multiview``: the strobes (a rig file, :func:`seacolour.multiview.read_rig`);
+        by default a symmetric pair is fitted.
     overwrite : bool
         Replace an existing model file.
     progress : callable, optional
@@ -265,12 +295,13 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "attenuation",
     params, path = _fit(survey, mode=mode, out=out, target_mean=target_mean,
                         target_std=target_std, bins=bins, grid=grid, sample=sample, seed=seed,
                         options=options, scheduler=scheduler, workers=workers,
-                        strict=strict, overwrite=overwrite, progress=progress)
+                        strict=strict, overwrite=overwrite, progress=progress, rig=rig)
     return path
 
 
 def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed, options,
-         scheduler, workers, strict, overwrite, progress) -> tuple[CorrectionParams, Path]:
+         scheduler, workers, strict, overwrite, progress, rig=None
+         ) -> tuple[CorrectionParams, Path]:
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     if sample is not None:
@@ -282,15 +313,27 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
     _warn_missing_ranges(found)
     items = sample_items(found.items, sample, seed)
     scheduler = Scheduler.of(scheduler, workers)
+    observer = _surface_observer(found, seed) if mode == "multiview" else None
+    rig = _rig(rig)
     gathered = survey_stats(items, bins=bins, grid=grid, options=options, scheduler=scheduler,
-                            strict=strict, progress=progress)
+                            strict=strict, observer=observer, progress=progress)
     _warn_skipped(gathered.skipped, "fit")
     stats = gathered.stats
-    if mode == "attenuation" and not stats.bin_count.any():
+    if mode in ("attenuation", "multiview") and not stats.bin_count.any():
         raise SurveyError(f"{found.root / 'ranges'}: no known range (finite, > 0) in any "
-                          "range map; mode 'attenuation' needs them (or use --mode pixel)")
+                          f"range map; mode {mode!r} needs them (or use --mode pixel)")
+    # multiview models keep the paper's fit too, so that `run --compare` can show both
     fit = (fit_attenuation(stats, mapper=lambda func, jobs: scheduler.map(func, jobs))
-           if mode == "attenuation" else None)
+           if mode in ("attenuation", "multiview") else None)
+    multiview = None
+    if observer is not None:
+        from seacolour.multiview import Observations, fit_multiview
+
+        try:
+            multiview = fit_multiview(Observations.concat(gathered.observations),
+                                      stats.height, stats.width, rig=rig)
+        except ValueError as exc:
+            raise SurveyError(f"{found.root}: {exc}") from None
     from seacolour.ranges import read_ranges_summary
 
     summary = read_ranges_summary(found.root)
@@ -299,9 +342,28 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
     description = {"root": str(found.root.resolve()), "images": len(found.items),
                    "images_used": stats.n_images, "sample_seed": seed if sample else None,
                    "range_units": units, "skipped": gathered.skipped}
-    params = correction_params(stats, mode, fit=fit, target_mean=target_mean,
-                               target_std=target_std, survey=description)
+    params = correction_params(stats, mode, fit=fit, multiview=multiview,
+                               target_mean=target_mean, target_std=target_std,
+                               survey=description)
     return params, save_model(path, params)
+
+
+def _rig(rig):
+    from seacolour.multiview import Rig, read_rig
+
+    return rig if rig is None or isinstance(rig, Rig) else read_rig(rig)
+
+
+def _surface_observer(found: Survey, seed: int):
+    """The sampler of surface points that the multiview calibration's pass uses."""
+    from seacolour.multiview import SurfaceObserver
+    from seacolour.sfm.mesh import read_mesh
+    from seacolour.sfm.model import read_model
+
+    if found.sfm is None or found.mesh is None:
+        raise SurveyError(f"{found.root}: mode 'multiview' needs the SfM model (sfm/) and a "
+                          "mesh (mesh.ply) to match surface points across images")
+    return SurfaceObserver.of(*read_mesh(found.mesh), read_model(found.sfm), seed=seed)
 
 
 def _warn_missing_ranges(found: Survey) -> None:
@@ -389,9 +451,13 @@ def correct_survey(survey: str | os.PathLike, model: str | os.PathLike | Correct
                        "images": [item.image.name for item in found.items]})
     journal = Journal.begin(out / JOURNAL, job, targets,
                             [t for t in targets if t.exists()], overwrite)
-    if params.mode == "attenuation":
+    if params.mode in ("attenuation", "multiview"):
         _warn_missing_ranges(found)
-    todo = [(item, target) for item, target in zip(found.items, targets, strict=True)
+    cameras = _cameras(found) if params.mode == "multiview" else {}
+    rays = {camera: camera.pixel_rays().astype(np.float32)
+            for camera in set(cameras.values())}
+    todo = [(item, target, cameras.get(item.stem))
+            for item, target in zip(found.items, targets, strict=True)
             if target not in journal.done]
     done = len(targets) - len(todo)
 
@@ -399,7 +465,8 @@ def correct_survey(survey: str | os.PathLike, model: str | os.PathLike | Correct
         if progress is not None:
             progress(done + n, len(targets))
 
-    messages = scheduler.map(_correct_job, todo, shared=(params, size, fmt, options, strict),
+    messages = scheduler.map(_correct_job, todo,
+                             shared=(params, size, fmt, options, strict, rays),
                              progress=report)
     skipped = [m for m in messages if m is not None]
     _warn_skipped(skipped, "correct")
@@ -436,15 +503,24 @@ def _preflight(items: Sequence[SurveyItem], size: tuple[int, int]) -> None:
                               f"{item.image.name} is {size[1]}x{size[0]}")
 
 
-def _correct_job(job: tuple[SurveyItem, Path], params: CorrectionParams,
-                 size: tuple[int, int], fmt: str, options: ImageOptions | None,
-                 strict: bool) -> str | None:
-    item, target = job
+def _correct_job(job: tuple, params: CorrectionParams, size: tuple[int, int], fmt: str,
+                 options: ImageOptions | None, strict: bool, rays: dict) -> str | None:
+    item, target, camera = job
     loaded = _load(item, options, size, strict)
     if isinstance(loaded, str):
         return loaded
-    write_image(target, correct_image(*loaded, params), fmt)
+    write_image(target, correct_image(*loaded, params, rays=rays.get(camera)), fmt)
     return None
+
+
+def _cameras(found: Survey) -> dict:
+    """Image stem -> its camera in the SfM model (multiview needs the pixel rays)."""
+    from seacolour.sfm.model import read_model
+
+    if found.sfm is None:
+        raise SurveyError(f"{found.root}: a multiview model needs the survey's SfM model "
+                          "(sfm/) for the camera rays")
+    return {view.stem: view.camera for view in read_model(found.sfm)}
 
 
 def _params_digest(params: CorrectionParams) -> str:
@@ -514,7 +590,8 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
                report: bool = True, command: str | None = None,
                options: ImageOptions | None = None,
                scheduler: Scheduler | str | None = None, workers: int | None = None,
-               strict: bool = False, overwrite: bool = False,
+               strict: bool = False, rig: str | os.PathLike | None = None,
+               overwrite: bool = False,
                progress: Callable[[str], Progress] | None = None) -> RunResult:
     """Fit, correct, evaluate and report on a survey in one go (the ``run`` stage).
 
@@ -543,13 +620,17 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
         raise ValueError(f"{out} exists and is not empty; pass overwrite=True (--overwrite)")
     found = discover_survey(survey)
     _output_dir(found, out / "images")
-    params, model_path = _fit(survey, mode="attenuation" if mode == "attenuation" or compare
-                              else mode, out=out / MODEL_NAME, target_mean=target_mean,
-                              target_std=target_std, bins=bins, grid=grid, sample=sample,
-                              seed=seed, options=options, scheduler=scheduler,
-                              workers=workers, strict=strict, overwrite=True,
-                              progress=bar("fit"))
-    modes = [m for m in MODES if compare or m == mode]
+    # One statistics pass serves every mode compared: the attenuation fit (and the
+    # multiview calibration) include what the simpler modes need.
+    fit_mode = mode if mode == "multiview" or not compare else "attenuation"
+    params, model_path = _fit(survey, mode=fit_mode, out=out / MODEL_NAME,
+                              target_mean=target_mean, target_std=target_std, bins=bins,
+                              grid=grid, sample=sample, seed=seed, options=options,
+                              scheduler=scheduler, workers=workers, strict=strict,
+                              overwrite=True,
+                              progress=bar("fit"), rig=rig)
+    # --compare: the paper's three modes, and multiview when it is the run's mode
+    modes = [m for m in MODES if m == mode or (compare and m in PAPER_MODES)]
     folders: dict[str, Path] = {}
     for name in modes:
         folder = out / "images" if name == mode else out / "compare" / name
@@ -619,7 +700,9 @@ def _with_mode(params: CorrectionParams, mode: str) -> CorrectionParams:
         mode=mode, target_mean=params.target_mean, target_std=params.target_std,
         height=params.height, width=params.width, global_mean=params.global_mean,
         global_std=params.global_std, pixel_mean=params.pixel_mean,
-        pixel_std=params.pixel_std, fit=params.fit if mode == "attenuation" else None,
+        pixel_std=params.pixel_std,
+        fit=params.fit if mode in ("attenuation", "multiview") else None,
+        multiview=params.multiview if mode == "multiview" else None,
         samples=params.samples, survey=params.survey)
 
 

@@ -6,8 +6,11 @@ Every stage that loops over images (``ranges``, the statistics pass of ``fit``, 
 
 * :meth:`Scheduler.map`: one result per job, in job order (corrected images, range maps);
 * :meth:`Scheduler.reduce`: partial results (statistics of a chunk of images, a texture
-  reservoir of a chunk of views) combined by a fixed tree of pairwise-ordered merges, so
-  only partial results travel, never images, and memory stays flat in the number of jobs.
+  reservoir of a chunk of views) combined by a fixed tree of ordered merges, so only
+  partial results travel, never images. The tree's fan-in is the caller's choice: groups of
+  4 by default; ``split_every=None`` is the left fold (each partial merged into the running
+  total as soon as it and its predecessors are done), which holds the fewest partials at
+  once (about one per worker, whatever the number of jobs) for large partials.
 
 Results do not depend on the scheduler or the number of workers: the jobs (and the chunks
 of images inside them) are fixed by the data alone, and the merge tree is fixed by the
@@ -44,7 +47,6 @@ from seacolour.progress import Progress
 __all__ = ["SCHEDULERS", "Scheduler", "chunks", "default_workers", "job_chunks"]
 
 SCHEDULERS = ("local", "synchronous", "threads", "processes")
-_SPLIT_EVERY = 4
 
 
 def default_workers() -> int:
@@ -148,17 +150,22 @@ class Scheduler:
 
     def reduce(self, func: Callable, jobs: Sequence, combine: Callable, *,
                shared: tuple = (), weights: Sequence[int] | None = None,
-               progress: Progress | None = None) -> Any:
+               progress: Progress | None = None, split_every: int | None = 4) -> Any:
         """``combine`` over ``func(job, *shared)`` of every job, by a fixed merge tree.
 
         ``combine(a, b)`` must be associative; leaves are merged in job order, groups of
-        up to 4 at a time (``combine(combine(combine(p0, p1), p2), p3)``) level by level,
-        so the result is the same whatever the scheduler.
+        up to ``split_every`` at a time (``combine(combine(combine(p0, p1), p2), p3)``)
+        level by level, or all in one left fold when ``split_every`` is None, so the result
+        is the same whatever the scheduler.
         """
         jobs = list(jobs)
         if not jobs:
             raise ValueError("jobs must not be empty")
-        return self._run(func, jobs, shared, combine, weights, progress)
+        if split_every is not None and (isinstance(split_every, bool)
+                                        or not isinstance(split_every, int) or split_every < 2):
+            raise ValueError(f"split_every must be an integer >= 2 or None, got {split_every!r}")
+        fold = functools.partial(_tree, split_every=split_every or len(jobs) + 1)
+        return self._run(func, jobs, shared, (combine, fold), weights, progress)
 
     # ----------------------------------------------------------------------------------
     def _run(self, func, jobs, shared, combine, weights, progress):
@@ -185,11 +192,11 @@ def _is_address(spec: object) -> bool:
     return bool(host) and port.isdigit()
 
 
-def _tree(nodes: list, combine: Callable) -> Any:
-    """Merge ``nodes`` level by level in groups of :data:`_SPLIT_EVERY`, in order."""
+def _tree(nodes: list, combine: Callable, split_every: int) -> Any:
+    """Merge ``nodes`` level by level in groups of ``split_every``, in order."""
     while len(nodes) > 1:
-        nodes = [functools.reduce(combine, nodes[i:i + _SPLIT_EVERY])
-                 for i in range(0, len(nodes), _SPLIT_EVERY)]
+        nodes = [functools.reduce(combine, nodes[i:i + split_every])
+                 for i in range(0, len(nodes), split_every)]
     return nodes[0]
 
 
@@ -210,7 +217,10 @@ def _serial(func, jobs, shared, combine, weights, progress):
     for i, job in enumerate(jobs):
         results.append(func(job, *shared))
         tally(i)
-    return results if combine is None else _tree(results, combine)
+    if combine is None:
+        return results
+    merge, tree = combine
+    return tree(results, merge)
 
 
 def _on_local(spec, workers, func, jobs, shared, combine, weights, progress):
@@ -231,9 +241,10 @@ def _on_local(spec, workers, func, jobs, shared, combine, weights, progress):
     if combine is None:
         targets = leaves
     else:
-        merge = dask.delayed(combine, pure=False)
+        merge, tree = combine
+        merge = dask.delayed(merge, pure=False)
         counter = itertools.count()
-        targets = [_tree(leaves, lambda a, b: merge(
+        targets = [tree(leaves, lambda a, b: merge(
             a, b, dask_key_name=f"{token}-merge-{next(counter)}"))]
     scheduler = "threads" if spec == "local" else spec
     with Report():
@@ -245,7 +256,8 @@ def _on_local(spec, workers, func, jobs, shared, combine, weights, progress):
 def _on_cluster(client, func, jobs, shared, combine, weights, progress):
     from distributed import as_completed
 
-    args = [client.scatter(obj, broadcast=True, hash=False) for obj in shared]
+    # Wrapped in a list: scatter would split a dict, list or tuple into one future each.
+    args = [client.scatter([obj], broadcast=True, hash=False)[0] for obj in shared]
     token = uuid.uuid4().hex
     leaves = [client.submit(func, job, *args, key=f"seacolour-{token}-{i}", pure=False)
               for i, job in enumerate(jobs)]
@@ -255,12 +267,14 @@ def _on_cluster(client, func, jobs, shared, combine, weights, progress):
         for future in as_completed(leaves, loop=client.loop):
             tally(index[future.key])
         return client.gather(leaves)
+    merge, tree = combine
     counter = itertools.count()
-    root = _tree(list(leaves), lambda a, b: client.submit(
-        combine, a, b, key=f"seacolour-{token}-merge-{next(counter)}", pure=False))
+    root = tree(list(leaves), lambda a, b: client.submit(
+        merge, a, b, key=f"seacolour-{token}-merge-{next(counter)}", pure=False))
     pending = as_completed(leaves, loop=client.loop)
     del leaves  # the merge tree holds them; leaf results are freed once merged
     for future in pending:
         tally(index[future.key])
-        future.release()
+        if future.key != root.key:  # one job: the leaf is the result
+            future.release()
     return root.result()

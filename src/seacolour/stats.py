@@ -408,7 +408,7 @@ def accumulate(stats: SurveyStats, image: np.ndarray, ranges: np.ndarray | None)
     stats.n_out_of_range += int(out_of_range)
 
 
-def merge(a: SurveyStats, b: SurveyStats) -> SurveyStats:
+def merge(a: SurveyStats, b: SurveyStats, *, inplace: bool = False) -> SurveyStats:
     """Statistics of the union of two disjoint image sets.
 
     Counts add exactly; sums add, so the result equals a single pass over both sets up to
@@ -418,11 +418,14 @@ def merge(a: SurveyStats, b: SurveyStats) -> SurveyStats:
     ----------
     a, b : SurveyStats
         Statistics with the same image size, grid and bin edges.
+    inplace : bool
+        Add ``b`` into ``a`` and return ``a`` (no new arrays: a reduction over many partial
+        statistics then holds only the partials themselves). The sums are the same.
 
     Returns
     -------
     SurveyStats
-        A new object; ``a`` and ``b`` are left unchanged.
+        A new object, ``a`` and ``b`` left unchanged; or ``a`` itself with ``inplace``.
 
     Raises
     ------
@@ -440,6 +443,13 @@ def merge(a: SurveyStats, b: SurveyStats) -> SurveyStats:
     if not np.array_equal(a.edges, b.edges):
         raise ValueError(f"cannot merge statistics with different range-bin edges: "
                          f"{a.edges} vs {b.edges}")
+    if inplace:
+        for name in _ARRAYS:
+            np.add(getattr(a, name), getattr(b, name), out=getattr(a, name))
+        a.n_images += b.n_images
+        a.n_with_range += b.n_with_range
+        a.n_out_of_range += b.n_out_of_range
+        return a
     arrays = {name: getattr(a, name) + getattr(b, name) for name in _ARRAYS}
     return SurveyStats(height=a.height, width=a.width, grid=a.grid, edges=a.edges.copy(),
                        n_images=a.n_images + b.n_images,

@@ -43,6 +43,12 @@ class SimulationParams:
         Texel spacing of the albedo raster (m); the albedo is its bilinear interpolation.
     albedo_mean : float
         Mean albedo of every channel over the terrain (the seafloor is grey on average).
+    top_crust : float
+        Cover (0..1) of a strongly red crust (sponges, coralline algae) on boulder *tops*:
+        coloured material at a biased range, since the vehicle sees tops from closer. The
+        seafloor stays grey on average over the whole terrain, but not at every range.
+    top_crust_height : (float, float)
+        Height above the surrounding sand (m) over which the crust fades in.
     sensor_width, sensor_height, focal_px : float
         The reference AUV camera (1360x1024, fx = fy = 1500 px); rendering at another size
         scales the focal length with the width, so the horizontal field of view is kept.
@@ -114,6 +120,8 @@ class SimulationParams:
     # albedo
     texture_spacing: float = 0.01
     albedo_mean: float = 0.45
+    top_crust: float = 0.0
+    top_crust_height: tuple[float, float] = (0.15, 0.35)
     # camera
     sensor_width: int = 1360
     sensor_height: int = 1024
@@ -180,6 +188,12 @@ class SimulationParams:
             value = getattr(self, name)
             if len(value) != length or any(not math.isfinite(v) or v < 0 for v in value):
                 raise ValueError(f"{name} must be {length} non-negative numbers, got {value!r}")
+        if not 0 <= self.top_crust <= 1:
+            raise ValueError(f"top_crust must be in [0, 1], got {self.top_crust!r}")
+        low, high = self.top_crust_height
+        if not 0 <= low < high:
+            raise ValueError(f"top_crust_height must be (low, high) with 0 <= low < high, "
+                             f"got {self.top_crust_height!r}")
         low, high = self.boulder_radius
         if not 0 < low <= high:
             raise ValueError(f"boulder_radius must be (min, max) with 0 < min <= max, "
@@ -205,8 +219,10 @@ class SimulationParams:
 
 #: Named parameter sets. ``"eq7"`` renders the same scene and survey as ``"default"`` (same
 #: seed, same terrain and poses) with Eq. 7 as the image formation model and less noise, so
-#: that a fit of a*, b, c can be checked against the truth.
+#: that a fit of a*, b, c can be checked against the truth. ``"biased"`` is the default
+#: scene with red crusts on the boulder tops (the paper's open problem, Sec. VI).
 PRESETS: dict[str, SimulationParams] = {
     "default": SimulationParams(),
     "eq7": replace(SimulationParams(), model="eq7", full_well=40000.0, read_noise_dn=1.0),
+    "biased": replace(SimulationParams(), top_crust=0.9),
 }

@@ -209,7 +209,10 @@ def make_terrain(params: SimulationParams, extent: tuple[float, float, float, fl
     heights = base + rough * np.where(rock, 2.0, 1.0)
 
     rock_cover = _cv2().GaussianBlur(rock.astype(np.float32), (0, 0), 1.0)
-    albedo = _albedo(params, origin, h, rock_cover, (xmax - xmin, ymax - ymin), rng)
+    low, high = params.top_crust_height
+    top_cover = rock_cover * _smoothstep(base - sand, low, high).astype(np.float32)
+    albedo = _albedo(params, origin, h, rock_cover, top_cover, (xmax - xmin, ymax - ymin),
+                     rng)
     return Terrain(origin, h, heights, params.texture_spacing, albedo, boulders)
 
 
@@ -259,7 +262,7 @@ def _boulders(params: SimulationParams, origin: np.ndarray, shape: tuple[int, in
 
 
 def _albedo(params: SimulationParams, origin: np.ndarray, grid_spacing: float,
-            rock_cover: np.ndarray, size: tuple[float, float],
+            rock_cover: np.ndarray, top_cover: np.ndarray, size: tuple[float, float],
             rng: np.random.Generator) -> np.ndarray:
     """The albedo raster: materials from procedural noise, fine texture, grey on average."""
     ts = params.texture_spacing
@@ -272,11 +275,15 @@ def _albedo(params: SimulationParams, origin: np.ndarray, grid_spacing: float,
     # Rock cover at the texels: texel [i, j] and grid sample [i, j] share the origin, so
     # texel (j, i) is at grid coordinates (j, i) * ts / grid_spacing (bilinear).
     scale = ts / grid_spacing
-    rock = cv2.warpAffine(rock_cover.astype(np.float32),
-                          np.array([[scale, 0, 0], [0, scale, 0]], np.float64), (tx, ty),
-                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                          borderMode=cv2.BORDER_REPLICATE)
-    np.clip(rock, 0, 1, out=rock)
+
+    def at_texels(cover: np.ndarray) -> np.ndarray:
+        out = cv2.warpAffine(cover.astype(np.float32),
+                             np.array([[scale, 0, 0], [0, scale, 0]], np.float64), (tx, ty),
+                             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                             borderMode=cv2.BORDER_REPLICATE)
+        return np.clip(out, 0, 1, out=out)
+
+    rock = at_texels(rock_cover)
 
     def noise(*wavelengths_m: float) -> np.ndarray:
         amps = np.asarray(wavelengths_m) ** 0.5  # fine octaves weaker than coarse ones
@@ -307,6 +314,12 @@ def _albedo(params: SimulationParams, origin: np.ndarray, grid_spacing: float,
     sponge = _smoothstep(noise(0.08, 0.2), 1.9, 2.2)
     sponge_colour = rgb(SPONGE) * (1 + 0.2 * grain)[..., None]
     colour += (sponge_colour - colour) * sponge[..., None]
+    # Red crusts on boulder tops (preset "biased"); drawn only when asked for, so the
+    # other presets keep their random stream and scene.
+    if params.top_crust > 0:
+        crust_cover = params.top_crust * at_texels(top_cover)
+        crust_colour = rgb(SPONGE) * (1 + 0.2 * noise(0.03, 0.08))[..., None]
+        colour += (crust_colour - colour) * crust_cover[..., None]
     # Fine speckle over everything: the texture SIFT will match.
     colour *= (1 + 0.18 * noise(0.012, 0.025))[..., None]
 
