@@ -41,12 +41,15 @@ from seacolour.survey import discover_survey, load_item, write_image
 CACHE = Path(__file__).resolve().parent / ".cache"
 
 
-def cached_survey(n_images: int, size: tuple[int, int], seed: int) -> Path:
-    root = CACHE / f"survey-{n_images}-{size[0]}x{size[1]}-s{seed}"
+def cached_survey(n_images: int, size: tuple[int, int], seed: int,
+                  preset: str = "default") -> Path:
+    tag = "" if preset == "default" else f"-{preset}"
+    root = CACHE / f"survey-{n_images}-{size[0]}x{size[1]}-s{seed}{tag}"
     if not (root / ".complete").exists():
-        print(f"simulating {n_images} images at {size[0]}x{size[1]} into {root} (once) ...",
-              flush=True)
-        simulate_survey(root, n_images=n_images, size=size, seed=seed, overwrite=True)
+        print(f"simulating {n_images} images at {size[0]}x{size[1]} ({preset}) into {root} "
+              "(once) ...", flush=True)
+        simulate_survey(root, preset=preset, n_images=n_images, size=size, seed=seed,
+                        overwrite=True)
         (root / ".complete").write_text("ok")
     return root
 

@@ -416,3 +416,20 @@ def test_custom_params_are_accepted(tmp_path):
     result = simulate_survey(tmp_path / "s", preset=params, **TINY)
     meta = _meta(result)
     assert meta["preset"] == "custom" and meta["attenuation"] == [0.6, 0.2, 0.1]
+
+
+def test_biased_preset_puts_red_crusts_on_boulder_tops(tmp_path):
+    from seacolour.survey import read_range
+
+    out = simulate_survey(tmp_path / "b", preset="biased", n_images=6, size=(96, 72), seed=3)
+    near, far = [], []
+    for path in sorted((out.truth / "albedo").glob("*.tif")):
+        albedo = tifffile.imread(path).astype(np.float64)
+        ranges = read_range(out.truth / "ranges" / f"{path.stem}.tif")
+        cut = np.nanpercentile(ranges, [20, 80])
+        near.append(albedo[ranges < cut[0]])
+        far.append(albedo[ranges > cut[1]])
+    near, far = np.concatenate(near), np.concatenate(far)
+    redness = lambda a: (a[:, 0] / a[:, 1:].mean(axis=1)).mean()  # noqa: E731
+    # Closer surfaces (boulder tops) are redder: grey on average, but not at every range.
+    assert redness(near) > 1.15 * redness(far)

@@ -440,6 +440,9 @@ Mode = Annotated[str, typer.Option(
     help="greyworld: per channel (Eq. 8-14); pixel: per pixel (Eq. 15-17); attenuation: per "
          "pixel and range (Eq. 18-22); multiview: water, strobes and lighting calibrated from "
          "surface points seen in several images (needs sfm/ and a mesh).")]
+Robust = Annotated[bool, typer.Option(
+    help="Attenuation fit robust to coloured material at biased ranges (range-stratified, "
+         "Huber-weighted; beyond the paper).")]
 RigOpt = Annotated[Path | None, typer.Option(
     help="Mode multiview: strobe rig JSON (positions and axes in the camera frame); by "
          "default a symmetric pair is fitted.")]
@@ -461,6 +464,7 @@ Overwrite = Annotated[bool, typer.Option(help="Replace existing outputs.")]
 def fit(
     survey: Annotated[Path, typer.Argument(help="Survey folder.")],
     mode: Mode = "attenuation",
+    robust: Robust = False,
     rig: RigOpt = None,
     out: Annotated[Path | None, typer.Option(help="Model file (default: "
                                              "SURVEY/seacolour/model.npz).")] = None,
@@ -486,7 +490,7 @@ def fit(
                           target_std=target_std, bins=bins, grid=grid, sample=sample or None,
                           seed=seed, options=image_options(bit_depth, bayer, srgb),
                           scheduler=scheduler, workers=workers, strict=strict, rig=rig,
-                          overwrite=overwrite, progress=bar)
+                          robust=robust, overwrite=overwrite, progress=bar)
     log.info("model written to %s (inspect it with `seacolour inspect %s`)", path, path)
 
 
@@ -527,6 +531,7 @@ def run(
     survey: Annotated[Path, typer.Argument(help="Survey folder.")],
     out: Annotated[Path, typer.Option(help="Run folder: model, corrected images, metrics.")],
     mode: Mode = "attenuation",
+    robust: Robust = False,
     rig: RigOpt = None,
     compare: Annotated[bool, typer.Option(help="Also correct with the other modes (into "
                                           "OUT/compare/) and compare all in the metrics.")
@@ -561,7 +566,7 @@ def run(
                             report=make_report, command=shlex.join(["seacolour", *sys.argv[1:]]),
                             options=image_options(bit_depth, bayer, srgb),
                             scheduler=scheduler, workers=workers, strict=strict, rig=rig,
-                            overwrite=overwrite, progress=stage)
+                            robust=robust, overwrite=overwrite, progress=stage)
     if result.metrics:
         _print_metrics(result.metrics)
     typer.echo(f"corrected images: {result.images}")

@@ -511,6 +511,17 @@ def fit_multiview(obs: Observations, height: int, width: int, *, rig: Rig | None
     ValueError
         Bad parameters, or too few points seen in two or more images to fit.
     """
+    from threadpoolctl import threadpool_limits
+
+    # Many small dense solves: one BLAS thread is far faster than a pool fighting over the
+    # cores with the rest of the pipeline (10x here).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa,
+                          fit_backscatter, offset_bounds, tilt_bounds, iterations)
+
+
+def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_backscatter,
+               offset_bounds, tilt_bounds, iterations) -> MultiviewFit:
     if not isinstance(obs, Observations):
         raise ValueError(f"obs must be Observations, got {type(obs).__name__}")
     gx, gy = (int(v) for v in grid)
@@ -542,7 +553,7 @@ def fit_multiview(obs: Observations, height: int, width: int, *, rig: Rig | None
             vals = p.obs.intensity[:, ch]
             hi = 0.9 * float(np.percentile(vals[vals > 0], 2)) if (vals > 0).any() else 0.0
             if hi > 0:
-                out[ch] = _golden(lambda c, ch=ch: channel_scale(p, light, ch, c), 0.0, hi, 14)
+                out[ch] = _golden(lambda c, ch=ch: channel_scale(p, light, ch, c), 0.0, hi, 12)
         return out
 
     back = backscatters(search, search.light(rig))
@@ -554,9 +565,11 @@ def fit_multiview(obs: Observations, height: int, width: int, *, rig: Rig | None
             light = search.light(Rig.symmetric(o, t, rig.beam_exponent))
             return sum(channel_scale(search, light, ch, back[ch]) for ch in range(3))
 
-        for _ in range(2):  # coordinate descent: the two hardly interact
-            offset = _golden(lambda o, t=tilt: rig_scale(o, t), *offset_bounds, 14)
-            tilt = _golden(lambda t, o=offset: rig_scale(o, t), *tilt_bounds, 12)
+        # Coordinate descent, two rounds (offset and tilt trade off a little): offset to
+        # ~1 cm of a 1 m bracket, tilt to ~0.5 degree.
+        for _ in range(2):
+            offset = _golden(lambda o, t=tilt: rig_scale(o, t), *offset_bounds, 10)
+            tilt = _golden(lambda t, o=offset: rig_scale(o, t), *tilt_bounds, 8)
         rig = Rig.symmetric(offset, tilt, rig.beam_exponent)
         back = backscatters(search, search.light(rig))
 

@@ -244,7 +244,8 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "attenuation",
                options: ImageOptions | None = None,
                scheduler: Scheduler | str | None = None, workers: int | None = None,
                strict: bool = False, rig: str | os.PathLike | None = None,
-               overwrite: bool = False, progress: Progress | None = None) -> Path:
+               robust: bool = False, overwrite: bool = False,
+               progress: Progress | None = None) -> Path:
     """Fit a survey's correction model and write it (the ``fit`` stage).
 
     Parameters
@@ -282,6 +283,9 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "attenuation",
     rig : path-like or Rig, optional
         Mode ``multiview``: the strobes (a rig file, :func:`seacolour.multiview.read_rig`);
         by default a symmetric pair is fitted.
+    robust : bool
+        Mode ``attenuation``: the robust per-pixel fit (range-stratified, Huber-weighted;
+        :func:`seacolour.fit.fit_attenuation`) for scenes that are not grey at every range.
     overwrite : bool
         Replace an existing model file.
     progress : callable, optional
@@ -295,12 +299,13 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "attenuation",
     params, path = _fit(survey, mode=mode, out=out, target_mean=target_mean,
                         target_std=target_std, bins=bins, grid=grid, sample=sample, seed=seed,
                         options=options, scheduler=scheduler, workers=workers,
-                        strict=strict, overwrite=overwrite, progress=progress, rig=rig)
+                        strict=strict, overwrite=overwrite, progress=progress, rig=rig,
+                        robust=robust)
     return path
 
 
 def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed, options,
-         scheduler, workers, strict, overwrite, progress, rig=None
+         scheduler, workers, strict, overwrite, progress, rig=None, robust=False
          ) -> tuple[CorrectionParams, Path]:
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -323,7 +328,8 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
         raise SurveyError(f"{found.root / 'ranges'}: no known range (finite, > 0) in any "
                           f"range map; mode {mode!r} needs them (or use --mode pixel)")
     # multiview models keep the paper's fit too, so that `run --compare` can show both
-    fit = (fit_attenuation(stats, mapper=lambda func, jobs: scheduler.map(func, jobs))
+    fit = (fit_attenuation(stats, robust=robust,
+                           mapper=lambda func, jobs: scheduler.map(func, jobs))
            if mode in ("attenuation", "multiview") else None)
     multiview = None
     if observer is not None:
@@ -591,7 +597,7 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
                options: ImageOptions | None = None,
                scheduler: Scheduler | str | None = None, workers: int | None = None,
                strict: bool = False, rig: str | os.PathLike | None = None,
-               overwrite: bool = False,
+               robust: bool = False, overwrite: bool = False,
                progress: Callable[[str], Progress] | None = None) -> RunResult:
     """Fit, correct, evaluate and report on a survey in one go (the ``run`` stage).
 
@@ -627,8 +633,7 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
                               target_mean=target_mean, target_std=target_std, bins=bins,
                               grid=grid, sample=sample, seed=seed, options=options,
                               scheduler=scheduler, workers=workers, strict=strict,
-                              overwrite=True,
-                              progress=bar("fit"), rig=rig)
+                              overwrite=True, progress=bar("fit"), rig=rig, robust=robust)
     # --compare: the paper's three modes, and multiview when it is the run's mode
     modes = [m for m in MODES if m == mode or (compare and m in PAPER_MODES)]
     folders: dict[str, Path] = {}

@@ -65,6 +65,7 @@ __all__ = [
     "make_plots",
     "plot_before_after",
     "plot_histograms",
+    "plot_illumination",
     "plot_parameter_maps",
     "plot_pixel_fits",
     "sample_pixels",
@@ -694,6 +695,61 @@ def _render_parameter_maps(params: CorrectionParams, path: Path) -> Path:
     return _save(fig, path)
 
 
+def plot_illumination(model: str | os.PathLike | CorrectionParams, out: str | os.PathLike,
+                      *, overwrite: bool = False) -> Path:
+    """The multiview calibration: its illumination map per channel, and in the title the
+    water attenuation, backscatter, strobes and residual disagreement.
+
+    Parameters
+    ----------
+    model : path-like or CorrectionParams
+        A model with a multiview calibration (mode ``multiview``).
+    out : path-like
+        The PNG to write.
+    overwrite : bool
+        Replace an existing ``out``.
+
+    Returns
+    -------
+    pathlib.Path
+    """
+    path = _check_out(out, overwrite)
+    params = _as_model(model)
+    if params.multiview is None:
+        raise ValueError("model has no multiview calibration (fit with mode 'multiview')")
+    return _render_illumination(params, path)
+
+
+def _render_illumination(params: CorrectionParams, path: Path) -> Path:
+    from seacolour.multiview import _bilinear_weights
+
+    mv = params.multiview
+
+    w, h = min(params.width, 320), min(params.height, 240)
+    jj, ii = np.meshgrid((np.arange(w) + 0.5) * params.width / w,
+                         (np.arange(h) + 0.5) * params.height / h)
+    vals, (rows, cols) = _bilinear_weights(np.column_stack([jj.ravel(), ii.ravel()]),
+                                           params.height, params.width,
+                                           mv.illumination.shape[1::-1])
+    fig = _figure(3 * _MAP_WIDTH, _MAP_WIDTH * h / w + 1.2)
+    axes = fig.subplots(1, 3)
+    for ch, ax in enumerate(axes):
+        node = mv.illumination[..., ch].ravel()
+        level = np.exp(np.bincount(rows, vals * node[cols], minlength=w * h)).reshape(h, w)
+        shown = ax.imshow(level / level.max(), cmap="magma", vmin=0, vmax=1,
+                          extent=(0, params.width, params.height, 0))
+        ax.set_title(f"{CHANNELS[ch]}: b = {mv.attenuation[ch]:.3f}, "
+                     f"residual {mv.residual[ch]:.3f}", fontsize=9)
+        ax.set_xlabel("u (px)", fontsize=8)
+        fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02)
+    strobes = "; ".join("(" + ", ".join(f"{v:+.2f}" for v in p) + ")"
+                        for p in mv.rig.positions)
+    fig.suptitle(f"Multiview illumination A(u, v) (relative); strobes "
+                 f"{'fitted' if mv.rig_fitted else 'given'} at {strobes} (camera frame); "
+                 f"backscatter {_rgb(mv.backscatter)}", fontsize=9)
+    return _save(fig, path)
+
+
 # --------------------------------------------------------------------------- example images
 
 def default_stems(survey: str | os.PathLike | Survey, n: int = _N_STEMS) -> list[str]:
@@ -943,12 +999,15 @@ def make_plots(survey: str | os.PathLike | Survey,
     Returns
     -------
     dict of str -> pathlib.Path
-        Plot name (keys of :data:`PLOT_FILES`) -> written file.
+        Plot name (keys of :data:`PLOT_FILES`, and ``illumination`` for a multiview model,
+        :func:`plot_illumination`) -> written file.
     """
     found = _as_survey(survey)
     out = Path(out_dir) if out_dir is not None else found.work_dir / "plots"
     targets = {name: _check_out(out / file, overwrite) for name, file in PLOT_FILES.items()}
     params = _as_model(model)
+    if params.multiview is not None:
+        targets["illumination"] = _check_out(out / "illumination.png", overwrite)
     pixels = default_pixels(params.width, params.height) if pixels is None else pixels
     _check_pixels(pixels, params.width, params.height)
     sets = _check_sets({RAW_SET: found.images_dir} if image_sets is None else image_sets)
@@ -974,4 +1033,6 @@ def make_plots(survey: str | os.PathLike | Survey,
     step(done + 2)
     written["histograms"] = _render_histograms(examples, stems, 64, targets["histograms"])
     step(done + 3)
+    if params.multiview is not None:
+        written["illumination"] = _render_illumination(params, targets["illumination"])
     return written

@@ -368,6 +368,26 @@ def _fit_diagnostics(summary: dict, model_path: Path) -> str:
                "correct": read_skipped(model_path.parent / "images" / JOURNAL)}
     skipped_rows = "\n".join(f'<li><b>{_e(stage)}</b>: {_e(message)}</li>'
                               for stage, messages in skipped.items() for message in messages)
+    mv = summary.get("multiview")
+    if isinstance(mv, dict):
+        units = "1/m" if survey.get("range_units", "metres") == "metres" else "1/model unit"
+        strobes = "; ".join("(" + ", ".join(f"{v:+.3f}" for v in st["position"]) + ")"
+                            for st in mv["rig"]["strobes"])
+        channels = ("R", "G", "B")
+        mrows = [(f"water attenuation b ({units})",
+                  " / ".join(_fmt(mv["attenuation"][c]) for c in channels)),
+                 ("backscatter B (R / G / B)",
+                  " / ".join(_fmt(mv["backscatter"][c]) for c in channels)),
+                 (f"strobes, camera frame ({'fitted' if mv['rig_fitted'] else 'given'})",
+                  _e(strobes)),
+                 ("residual disagreement across views (log, robust)",
+                  " / ".join(_fmt(mv["residual"][c]) for c in channels)),
+                 ("correspondences", f"{_fmt(mv['points'])} points, "
+                                     f"{_fmt(mv['observations'])} observations")]
+        parts.append("<h3>Multiview calibration</h3>"
+                     '<p class="caption">Water, strobes and lighting fitted to surface points '
+                     "seen in several images; the illumination map is in the plots.</p>"
+                     + _kv_table(mrows, "multiview"))
     count = sum(len(m) for m in skipped.values())
     parts.append(f'<h3>Unreadable images skipped: {count}</h3>'
                  + (f'<ul class="skipped">{skipped_rows}</ul>' if count else
