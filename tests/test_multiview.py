@@ -38,21 +38,23 @@ def synthetic_observations(rig, n_points=3000, seed=0):
     """
     rng = np.random.default_rng(seed)
     xy = rng.uniform(-3, 3, (n_points, 2))
-    z = 0.3 * np.sin(xy[:, 0] * 1.3) * np.cos(xy[:, 1] * 0.9)
+    # Boulder-field relief: ranges vary across an image, which separates the strobes'
+    # offset from their tilt (both move light across the image).
+    z = 0.6 * np.sin(xy[:, 0] * 1.3) * np.cos(xy[:, 1] * 0.9)
     points = np.column_stack([xy, z])
-    dzdx = 0.39 * np.cos(xy[:, 0] * 1.3) * np.cos(xy[:, 1] * 0.9)
-    dzdy = -0.27 * np.sin(xy[:, 0] * 1.3) * np.sin(xy[:, 1] * 0.9)
+    dzdx = 0.78 * np.cos(xy[:, 0] * 1.3) * np.cos(xy[:, 1] * 0.9)
+    dzdy = -0.54 * np.sin(xy[:, 0] * 1.3) * np.sin(xy[:, 1] * 0.9)
     normals = np.column_stack([-dzdx, -dzdy, np.ones(n_points)])
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     # Reflectance: red crusts on the high ground, everything else grey-ish.
     refl = rng.uniform(0.2, 0.7, (n_points, 3))
-    refl[z > 0.1] *= np.array([1.8, 0.6, 0.5])
+    refl[z > 0.2] *= np.array([1.8, 0.6, 0.5])
     parts = []
     # camera looking down (-z world): cam x = world x, cam y = -world y, cam z = -world z
     rotation = np.diag([1.0, -1.0, -1.0])
     for cx in np.arange(-2.5, 2.6, 0.5):
         for cy in np.arange(-2.5, 2.6, 0.5):
-            altitude = 2.0 + 1.0 * rng.uniform()
+            altitude = 1.8 + 1.4 * rng.uniform()
             centre = np.array([cx, cy, altitude])
             xc = (points - centre) @ rotation.T
             u = FOCAL * xc[:, 0] / xc[:, 2] + W / 2
@@ -174,19 +176,26 @@ def test_multiview_mode_end_to_end(sim_survey, tmp_path):
     assert index["multiview"] < 0.75 * index["attenuation"], index
 
 
-def test_inspect_and_plots_show_the_physical_parameters(sim_survey, tmp_path):
+def test_a_given_rig_through_the_cli_and_what_inspect_and_plots_show(sim_survey, tmp_path,
+                                                                    true_rig):
     from typer.testing import CliRunner
 
     from seacolour.cli import app
     from seacolour.pipeline import fit_survey
     from seacolour.plots import plot_illumination
 
-    path = fit_survey(sim_survey.survey, mode="multiview", out=tmp_path / "m.npz", grid=8,
-                      sample=12)
-    shown = CliRunner().invoke(app, ["inspect", str(path)])
+    rig = tmp_path / "rig.json"
+    rig.write_text(json.dumps(true_rig.to_dict()))
+    path = tmp_path / "m.npz"
+    runner = CliRunner()
+    made = runner.invoke(app, ["-q", "fit", str(sim_survey.survey), "--mode", "multiview",
+                               "--rig", str(rig), "--out", str(path), "--grid", "8",
+                               "--sample", "12"])
+    assert made.exit_code == 0, made.output
+    shown = runner.invoke(app, ["inspect", str(path)])
     assert shown.exit_code == 0, shown.output
-    for text in ("multiview: water attenuation b R", "1/m", "strobes (fitted, camera frame)",
-                 "residual disagreement across views"):
+    for text in ("multiview: water attenuation b R", "1/m", "strobes (given, camera frame)",
+                 "(+0.400, +0.000, +0.000)", "residual disagreement across views"):
         assert text in shown.output
     png = plot_illumination(path, tmp_path / "ill.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -405,11 +405,13 @@ class _ChannelFit:
     b: float
     alpha: np.ndarray
     rho: np.ndarray
-    scale: float
+    scale: float  # robust residual scale (1.4826 MAD): what the fit reports
+    loss: float  # mean Huber loss / delta² at a fixed threshold delta: smooth, for searches
 
 
 def _solve_channel(prob: _Problem, intensity: np.ndarray, light: tuple[np.ndarray, np.ndarray],
-                   backscatter: float, kappa: float, iterations: int) -> _ChannelFit:
+                   backscatter: float, kappa: float, iterations: int,
+                   delta: float = 0.05) -> _ChannelFit:
     """IRLS + Gauss-Newton fit of one channel for a given rig and backscatter."""
     import scipy.sparse as sp
 
@@ -422,7 +424,7 @@ def _solve_channel(prob: _Problem, intensity: np.ndarray, light: tuple[np.ndarra
     k = prob.phi.shape[1]
     b, alpha = 0.1, np.zeros(k)
     rho = np.zeros(prob.n_points)
-    scale = np.inf
+    scale, loss = np.inf, np.inf
     for _ in range(iterations):
         e = w * np.exp(-b * r)
         total = np.maximum(e.sum(axis=0), 1e-300)
@@ -445,11 +447,16 @@ def _solve_channel(prob: _Problem, intensity: np.ndarray, light: tuple[np.ndarra
         alpha, b = sol[:k], float(sol[k])
         # Points seen once carry no cross-view information: they fit exactly (res 0).
         multi = good & (per_point[prob.point] > weight + 1e-12)
-        scale = 1.4826 * float(np.median(np.abs(res[multi]))) if multi.any() else np.inf
+        if not multi.any():
+            break
+        magnitude = np.abs(res[multi])
+        scale = 1.4826 * float(np.median(magnitude))
+        loss = float(np.where(magnitude <= delta, 0.5 * magnitude ** 2,
+                              delta * (magnitude - 0.5 * delta)).mean()) / delta ** 2
         if not (scale > 0 and math.isfinite(scale)):
             break
         weight = good * np.minimum(1.0, _HUBER * scale / np.maximum(np.abs(res), 1e-12))
-    return _ChannelFit(b, alpha, rho, scale)
+    return _ChannelFit(b, alpha, rho, scale, loss)
 
 
 def _golden(func, lo: float, hi: float, steps: int) -> float:
@@ -542,8 +549,8 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
     search = prob.subset(_SEARCH_POINTS)
     quick = max(3, iterations // 2)
 
-    def channel_scale(p: _Problem, light, ch: int, c: float) -> float:
-        return _solve_channel(p, p.intensity[:, ch], light, c, kappa, quick).scale
+    def solve(p: _Problem, light, ch: int, c: float, delta: float = 0.05) -> _ChannelFit:
+        return _solve_channel(p, p.intensity[:, ch], light, c, kappa, quick, delta)
 
     def backscatters(p: _Problem, light) -> np.ndarray:
         out = np.zeros(3)
@@ -553,7 +560,8 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
             vals = p.obs.intensity[:, ch]
             hi = 0.9 * float(np.percentile(vals[vals > 0], 2)) if (vals > 0).any() else 0.0
             if hi > 0:
-                out[ch] = _golden(lambda c, ch=ch: channel_scale(p, light, ch, c), 0.0, hi, 12)
+                # The robust scale picks the backscatter best (it ignores shadows).
+                out[ch] = _golden(lambda c, ch=ch: solve(p, light, ch, c).scale, 0.0, hi, 12)
         return out
 
     back = backscatters(search, search.light(rig))
@@ -561,15 +569,20 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
         offset = float(np.linalg.norm(rig.positions[0]))
         tilt = math.degrees(math.atan2(abs(rig.axes[0, 0]), rig.axes[0, 2]))
 
-        def rig_scale(o: float, t: float) -> float:
+        # The rig by a smooth objective (the scale is a median: piecewise flat), Huber with
+        # each channel's own threshold, so that the noisy dark channel does not dominate.
+        light0 = search.light(rig)
+        deltas = [_HUBER * solve(search, light0, ch, back[ch]).scale for ch in range(3)]
+
+        def rig_loss(o: float, t: float) -> float:
             light = search.light(Rig.symmetric(o, t, rig.beam_exponent))
-            return sum(channel_scale(search, light, ch, back[ch]) for ch in range(3))
+            return sum(solve(search, light, ch, back[ch], deltas[ch]).loss for ch in range(3))
 
         # Coordinate descent, two rounds (offset and tilt trade off a little): offset to
         # ~1 cm of a 1 m bracket, tilt to ~0.5 degree.
         for _ in range(2):
-            offset = _golden(lambda o, t=tilt: rig_scale(o, t), *offset_bounds, 10)
-            tilt = _golden(lambda t, o=offset: rig_scale(o, t), *tilt_bounds, 8)
+            offset = _golden(lambda o, t=tilt: rig_loss(o, t), *offset_bounds, 10)
+            tilt = _golden(lambda t, o=offset: rig_loss(o, t), *tilt_bounds, 8)
         rig = Rig.symmetric(offset, tilt, rig.beam_exponent)
         back = backscatters(search, search.light(rig))
 
