@@ -551,7 +551,7 @@ def fit_values(root, model):
             refused([*fit, "--target-std", "0"], "target_std must be finite and > 0, got 0.0"),
             refused([*fit, "--target-std", "inf"], "target_std must be finite and > 0"),
             refused([*fit, "--mode", "magic"],
-                    "mode must be one of greyworld, pixel, attenuation, got 'magic'"),
+                    "mode must be one of greyworld, pixel, attenuation, multiview, got 'magic'"),
             refused([*fit, "--bayer", "XYZW"], "bayer must be one of RGGB, BGGR, GRBG, GBRG")]
 
 

@@ -467,14 +467,14 @@ def _grid_one_copy(fit):
 
 
 def _biased_stats(seed=21, n=80, h=8, w=8):
-    """Eq. 7 scenes where a red crust covers half of what is seen closer than 1.8 m."""
+    """Eq. 7 scenes with red crusts on most of what is seen at 1.5-1.7 m and 3.3-3.5 m."""
     rng = np.random.default_rng(seed)
     stats = SurveyStats.empty(h, w, EDGES_WIDE, grid=4)
     for _ in range(n):
         d = rng.uniform(1.2, 3.8, (h, w)).astype(np.float32)
         refl = rng.uniform(0.5, 1.5, (h, w, 3))
-        crust = (d < 1.8) & (rng.random((h, w)) < 0.5)
-        refl[crust] *= np.array([2.2, 0.7, 0.7])
+        band = ((d > 1.5) & (d < 1.7)) | ((d > 3.3) & (d < 3.5))
+        refl[band & (rng.random((h, w)) < 0.8)] *= np.array([2.5, 0.7, 0.7])
         image = 0.6 * refl * np.exp(-np.array([0.4, 0.15, 0.1]) * d[..., None]) + 0.02
         accumulate(stats, np.clip(image, 0, 1).astype(np.float32), d)
     return stats
@@ -490,7 +490,7 @@ def test_robust_fit_resists_colour_at_a_biased_range():
     assert robust.options["robust"] and not plain.options["robust"]
     red_plain = np.median(plain.b[plain.fitted[..., 0], 0])
     red_robust = np.median(robust.b[robust.fitted[..., 0], 0])
-    # The crust reads as a steeper red fall-off; the robust fit stays closer to b = 0.4.
-    assert abs(red_robust - 0.4) < abs(red_plain - 0.4), (red_plain, red_robust)
+    # The crusts bend the red curve; the robust fit downweights their bins: b near 0.4.
+    assert abs(red_robust - 0.4) < 0.1 < abs(red_plain - 0.4), (red_plain, red_robust)
     for name in ("a_star", "b", "c", "sigma_r", "r2"):
         assert np.isfinite(getattr(robust, name)).all()

@@ -637,7 +637,9 @@ def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0,
         concentrated at a biased range): range-stratified reweighting (each range bin's
         weight capped at the cell's median bin count, so the ranges seen most often do not
         dominate) and a Huber loss on the bin means (bins far off the cell's curve, e.g.
-        crusts seen from close, are downweighted), by iteratively reweighted fits.
+        crusts at some ranges, are downweighted), by iteratively reweighted fits. Colour
+        spread over a contiguous band of ranges still reads as attenuation: no per-pixel
+        fit can tell them apart (mode ``multiview`` can).
     mapper : callable, optional
         ``mapper(func, jobs)`` returning ``[func(job) for job in jobs]`` in order, e.g. a
         :meth:`seacolour.scheduler.Scheduler.map`: the cells are then fitted in bands of

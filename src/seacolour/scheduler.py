@@ -259,22 +259,46 @@ def _on_cluster(client, func, jobs, shared, combine, weights, progress):
     # Wrapped in a list: scatter would split a dict, list or tuple into one future each.
     args = [client.scatter([obj], broadcast=True, hash=False)[0] for obj in shared]
     token = uuid.uuid4().hex
-    leaves = [client.submit(func, job, *args, key=f"seacolour-{token}-{i}", pure=False)
-              for i, job in enumerate(jobs)]
-    index = {f.key: i for i, f in enumerate(leaves)}
     tally = _Tally(weights, progress)
     if combine is None:
+        leaves = [client.submit(func, job, *args, key=f"seacolour-{token}-{i}", pure=False)
+                  for i, job in enumerate(jobs)]
+        index = {f.key: i for i, f in enumerate(leaves)}
         for future in as_completed(leaves, loop=client.loop):
             tally(index[future.key])
         return client.gather(leaves)
-    merge, tree = combine
-    counter = itertools.count()
-    root = tree(list(leaves), lambda a, b: client.submit(
-        merge, a, b, key=f"seacolour-{token}-merge-{next(counter)}", pure=False))
-    pending = as_completed(leaves, loop=client.loop)
-    del leaves  # the merge tree holds them; leaf results are freed once merged
-    for future in pending:
-        tally(index[future.key])
-        if future.key != root.key:  # one job: the leaf is the result
-            future.release()
-    return root.result()
+    # A reduction: the client holds only the root, so the scheduler frees each partial once
+    # merged and, when a worker dies, recomputes what it held from the graph. Progress
+    # comes from events the leaves log on their worker (a leaf recomputed after a worker
+    # died logs again, hence the set).
+    topic = f"seacolour-{token}"
+    finished: set[int] = set()
+
+    def on_event(event) -> None:
+        index = int(event[1])
+        if index not in finished:
+            finished.add(index)
+            tally(index)
+
+    client.subscribe_topic(topic, on_event)
+    try:
+        leaves = [client.submit(_logged, func, topic, i, job, *args,
+                                key=f"seacolour-{token}-leaf-{i}", pure=False)
+                  for i, job in enumerate(jobs)]
+        merge, tree = combine
+        counter = itertools.count()
+        root = tree(leaves, lambda a, b: client.submit(
+            merge, a, b, key=f"seacolour-{token}-merge-{next(counter)}", pure=False))
+        del leaves
+        return root.result()
+    finally:
+        client.unsubscribe_topic(topic)
+
+
+def _logged(func: Callable, topic: str, index: int, job: Any, *shared: Any) -> Any:
+    """Run one job on a cluster worker and log its index for the client's progress."""
+    from distributed import get_worker
+
+    result = func(job, *shared)
+    get_worker().log_event(topic, index)
+    return result
