@@ -74,8 +74,11 @@ def print_quality(preset: str, rows: dict, fitted: dict, truth: dict) -> None:
     fitted_pos = np.array([s["position"] for s in fitted["rig"]["strobes"]])
     true_pos = np.asarray(truth["strobes"]["positions"])
     error = np.linalg.norm(fitted_pos - true_pos, axis=1)
+    axis = np.array(fitted["rig"]["strobes"][0]["axis"])
+    tilt = np.degrees(np.arctan2(abs(axis[0]), axis[2]))
     print(f"  strobes fitted {fitted_pos.round(3).tolist()}  true {true_pos.tolist()}  "
-          f"error {', '.join(f'{100 * e:.1f} cm' for e in error)}")
+          f"error {', '.join(f'{100 * e:.1f} cm' for e in error)}; tilt {tilt:.1f} deg "
+          f"(true {truth['params']['strobe_tilt_deg']:g})")
     print("  residual disagreement across views (log): "
           + " / ".join(f"{fitted['residual'][c]:.4f}" for c in "RGB"))
 

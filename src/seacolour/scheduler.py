@@ -281,16 +281,25 @@ def _on_cluster(client, func, jobs, shared, combine, weights, progress):
             tally(index)
 
     client.subscribe_topic(topic, on_event)
+    merge, tree = combine
+    counter = itertools.count()
+
+    # The scheduler runs tasks in submission order where it can, so submit in post-order
+    # (each merge right after its inputs): merges then run as soon as their partials exist
+    # instead of after every leaf, and the partials do not pile up on the workers.
+    def leaf(i: int) -> Callable:
+        return lambda: client.submit(_logged, func, topic, i, jobs[i], *args,
+                                     key=f"seacolour-{token}-leaf-{i}", pure=False)
+
+    def merged(a: Callable, b: Callable) -> Callable:
+        def submit():
+            left, right = a(), b()
+            return client.submit(merge, left, right, pure=False,
+                                 key=f"seacolour-{token}-merge-{next(counter)}")
+        return submit
+
     try:
-        leaves = [client.submit(_logged, func, topic, i, job, *args,
-                                key=f"seacolour-{token}-leaf-{i}", pure=False)
-                  for i, job in enumerate(jobs)]
-        merge, tree = combine
-        counter = itertools.count()
-        root = tree(leaves, lambda a, b: client.submit(
-            merge, a, b, key=f"seacolour-{token}-merge-{next(counter)}", pure=False))
-        del leaves
-        return root.result()
+        return tree([leaf(i) for i in range(len(jobs))], merged)().result()
     finally:
         client.unsubscribe_topic(topic)
 
