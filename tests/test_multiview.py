@@ -202,3 +202,33 @@ def test_a_given_rig_through_the_cli_and_what_inspect_and_plots_show(sim_survey,
     with pytest.raises(ValueError, match="no multiview calibration"):
         plot_illumination(fit_survey(sim_survey.survey, mode="pixel", out=tmp_path / "p.npz"),
                           tmp_path / "p.png")
+
+
+def test_reflectance_image_inverts_the_model_on_a_tilted_plane(true_rig):
+    from seacolour.multiview import MultiviewFit, reflectance_image
+
+    h, w = 48, 64
+    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = np.dstack([(jj - w / 2) / 60.0, (ii - h / 2) / 60.0, np.ones((h, w))])
+    rays /= np.linalg.norm(rays, axis=2, keepdims=True)
+    normal = np.array([0.2, -0.1, -1.0]) / np.linalg.norm([0.2, -0.1, -1.0])
+    # the plane n·X = -2.2 (it faces the camera)
+    ranges = -2.2 / (rays @ normal)
+    points = rays * ranges[..., None]
+    grid = np.random.default_rng(3).normal(0, 0.2, (4, 5, 3))
+    fit = MultiviewFit(h, w, TRUE_B, grid, TRUE_BACK, KAPPA, true_rig, False,
+                       np.ones(3), np.ones(3), np.zeros(3), 1, 1)
+    wk, rk = _light(points.reshape(-1, 3), np.tile(normal, (h * w, 1)), true_rig)
+    image = np.empty((h, w, 3))
+    for ch in range(3):
+        g = np.exp(fit.log_illumination()[..., ch].ravel() - TRUE_B[ch] * ranges.ravel()) * (
+            wk * np.exp(-TRUE_B[ch] * rk)).sum(axis=0)
+        image[..., ch] = (0.3 * g + TRUE_BACK[ch] * (1 - np.exp(-KAPPA * ranges.ravel()))
+                          ).reshape(h, w)
+    refl = reflectance_image(image.astype(np.float32), ranges.astype(np.float32),
+                             rays.astype(np.float32), fit)
+    np.testing.assert_allclose(refl, 0.3, rtol=2e-3)
+    holes = ranges.astype(np.float32)
+    holes[10, 10] = np.nan
+    assert np.isnan(reflectance_image(image.astype(np.float32), holes,
+                                      rays.astype(np.float32), fit)[10, 9:12]).all()

@@ -46,6 +46,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from seacolour.fit import check_target
 from seacolour.sfm.model import View
@@ -325,6 +326,21 @@ class MultiviewFit:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+    def log_illumination(self) -> np.ndarray:
+        """``(height, width, 3)`` float32 log illumination at every pixel centre (computed
+        once: every image of the survey needs the same map)."""
+        cached = self.__dict__.get("_log_illumination")
+        if cached is None:
+            h, w = self.height, self.width
+            jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+            vals, (rows, cols) = _bilinear_weights(np.column_stack([jj.ravel(), ii.ravel()]),
+                                                   h, w, self.illumination.shape[1::-1])
+            cached = np.stack([np.bincount(rows, vals * self.illumination[..., ch].ravel()[cols],
+                                           minlength=h * w) for ch in range(3)],
+                              axis=1).reshape(h, w, 3).astype(np.float32)
+            object.__setattr__(self, "_log_illumination", cached)
+        return cached
 
     def summary(self) -> dict:
         """JSON-able physical parameters (what ``inspect`` and the report show)."""
@@ -608,16 +624,80 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
 # Correction
 # --------------------------------------------------------------------------------------
 
-def _normals_from_ranges(points: np.ndarray) -> np.ndarray:
-    """Unit surface normals ``(H, W, 3)`` of a camera-frame point image, facing the camera."""
-    du = np.gradient(points, axis=1)
-    dv = np.gradient(points, axis=0)
-    n = np.cross(du, dv)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        n /= np.linalg.norm(n, axis=2, keepdims=True)
-    flip = np.einsum("ijk,ijk->ij", n, points) > 0
-    n[flip] *= -1.0
-    return n
+@njit(cache=True, nogil=True)
+def _point(ranges, rays, v, u, out):
+    d = ranges[v, u]
+    for k in range(3):
+        out[k] = d * rays[v, u, k]
+
+
+@njit(cache=True, nogil=True)
+def _reflectance_kernel(image, ranges, rays, log_a, b, back, kappa, positions, axes, p,
+                        min_cos, out):
+    """Per pixel: surface point and normal (central differences of the range map's points,
+    one-sided at the border, as numpy.gradient), the model's gain, the reflectance."""
+    h, w, _ = image.shape
+    x = np.empty(3)
+    xa = np.empty(3)
+    xb = np.empty(3)
+    du = np.empty(3)
+    dv = np.empty(3)
+    n = np.empty(3)
+    weight = np.empty(positions.shape[0])
+    reach = np.empty(positions.shape[0])
+    for v in range(h):
+        for u in range(w):
+            d = ranges[v, u]
+            ua, ub = max(u - 1, 0), min(u + 1, w - 1)
+            va, vb = max(v - 1, 0), min(v + 1, h - 1)
+            if not (d > 0) or not (ranges[v, ua] > 0) or not (ranges[v, ub] > 0) \
+                    or not (ranges[va, u] > 0) or not (ranges[vb, u] > 0):
+                for ch in range(3):
+                    out[v, u, ch] = np.nan
+                continue
+            _point(ranges, rays, v, u, x)
+            _point(ranges, rays, v, ua, xa)
+            _point(ranges, rays, v, ub, xb)
+            for k in range(3):
+                du[k] = (xb[k] - xa[k]) / (ub - ua)
+            _point(ranges, rays, va, u, xa)
+            _point(ranges, rays, vb, u, xb)
+            for k in range(3):
+                dv[k] = (xb[k] - xa[k]) / (vb - va)
+            n[0] = du[1] * dv[2] - du[2] * dv[1]
+            n[1] = du[2] * dv[0] - du[0] * dv[2]
+            n[2] = du[0] * dv[1] - du[1] * dv[0]
+            norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+            if not (norm > 0):
+                for ch in range(3):
+                    out[v, u, ch] = np.nan
+                continue
+            sign = -1.0 if n[0] * x[0] + n[1] * x[1] + n[2] * x[2] > 0 else 1.0
+            for k in range(3):
+                n[k] *= sign / norm
+            # Geometry of each strobe once (it does not depend on the channel).
+            for s in range(positions.shape[0]):
+                r2 = 0.0
+                for k in range(3):
+                    r2 += (x[k] - positions[s, k]) ** 2
+                r = math.sqrt(r2)
+                along = 0.0
+                facing = 0.0
+                for k in range(3):
+                    unit = (x[k] - positions[s, k]) / r
+                    along += unit * axes[s, k]
+                    facing -= unit * n[k]
+                along = max(along, 0.0)
+                beam = along * along if p == 2.0 else along ** p
+                weight[s] = beam * max(facing, min_cos) / r2
+                reach[s] = r + d  # light path: strobe to surface, surface to camera
+            scatter = 1.0 - math.exp(-kappa * d)
+            for ch in range(3):
+                gain = 0.0
+                for s in range(positions.shape[0]):
+                    gain += weight[s] * math.exp(log_a[v, u, ch] - b[ch] * reach[s])
+                signal = image[v, u, ch] - back[ch] * scatter
+                out[v, u, ch] = signal / gain if gain > 0 else np.nan
 
 
 def reflectance_image(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
@@ -641,27 +721,13 @@ def reflectance_image(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
         if not isinstance(value, np.ndarray) or value.shape != shape:
             got = value.shape if isinstance(value, np.ndarray) else type(value).__name__
             raise ValueError(f"{name} must have shape {shape}, got {got}")
-    d = ranges.astype(np.float64)
-    points = rays * d[..., None]
-    normals = _normals_from_ranges(points)
-    flat_p, flat_n = points.reshape(-1, 3), normals.reshape(-1, 3)
-    wk, rk = _light(flat_p, np.nan_to_num(flat_n), fit.rig)
-    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    vals, (rows, cols) = _bilinear_weights(np.column_stack([jj.ravel(), ii.ravel()]), h, w,
-                                           fit.illumination.shape[1::-1])
-    out = np.empty((h * w, 3))
-    dd = d.ravel()
-    for ch in range(3):
-        node = fit.illumination[..., ch].ravel()
-        log_a = np.bincount(rows, vals * node[cols], minlength=h * w)
-        b = fit.attenuation[ch]
-        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-            g = np.exp(log_a - b * dd) * (wk * np.exp(-b * rk)).sum(axis=0)
-            signal = image.reshape(-1, 3)[:, ch] - fit.backscatter[ch] * (
-                1.0 - np.exp(-fit.kappa * dd))
-            out[:, ch] = signal / g
-    out[~np.isfinite(dd) | ~np.isfinite(flat_n).all(axis=1)] = np.nan
-    return out.reshape(h, w, 3)
+    out = np.empty((h, w, 3), np.float32)
+    _reflectance_kernel(np.ascontiguousarray(image, dtype=np.float32),
+                        np.ascontiguousarray(ranges, dtype=np.float32),
+                        np.ascontiguousarray(rays, dtype=np.float32), fit.log_illumination(),
+                        fit.attenuation, fit.backscatter, float(fit.kappa), fit.rig.positions,
+                        fit.rig.axes, float(fit.rig.beam_exponent), _MIN_COS, out)
+    return out
 
 
 def correct_multiview(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
