@@ -11,27 +11,19 @@ from seacolour.survey import write_image, write_range
 runner = CliRunner()
 
 
-def _survey(root, sizes=((8, 6), (8, 6)), ranges=True):
-    for k, (w, h) in enumerate(sizes):
-        write_image(root / "images" / f"s{k}.png", np.full((h, w, 3), 0.25))
-        if ranges:
-            write_range(root / "ranges" / f"s{k}.tif", np.full((h, w), 2.0))
-    return root
-
-
 def test_version():
     result = runner.invoke(app, ["--version"])
     assert result.exit_code == 0 and __version__ in result.output
 
 
-def test_check_reports_a_valid_survey(tmp_path):
-    result = runner.invoke(app, ["-q", "check", str(_survey(tmp_path))])
+def test_check_reports_a_valid_survey(tmp_path, make_tiny_survey):
+    result = runner.invoke(app, ["-q", "check", str(make_tiny_survey(tmp_path))])
     assert result.exit_code == 0, result.output
     assert "2 images 8x6, 2 with range maps" in result.output
 
 
-def test_check_error_is_one_line_naming_the_file(tmp_path):
-    root = _survey(tmp_path)
+def test_check_error_is_one_line_naming_the_file(tmp_path, make_tiny_survey):
+    root = make_tiny_survey(tmp_path)
     (root / "images" / "s1.png").write_bytes(b"\x89PNG\r\n\x1a\nbroken")
     result = runner.invoke(app, ["-q", "check", str(root)])
     assert result.exit_code == 1
@@ -40,8 +32,8 @@ def test_check_error_is_one_line_naming_the_file(tmp_path):
     assert "Traceback" not in result.output
 
 
-def test_check_mixed_sizes(tmp_path):
-    result = runner.invoke(app, ["-q", "check", str(_survey(tmp_path, ((8, 6), (6, 8))))])
+def test_check_mixed_sizes(tmp_path, make_tiny_survey):
+    result = runner.invoke(app, ["-q", "check", str(make_tiny_survey(tmp_path, ((8, 6), (6, 8))))])
     assert result.exit_code == 1 and "images differ in size" in result.output
 
 
@@ -51,8 +43,8 @@ def test_check_empty_folder(tmp_path):
     assert result.exit_code == 1 and "no images" in result.output
 
 
-def test_bad_flag_value_is_a_usage_error(tmp_path):
-    result = runner.invoke(app, ["check", str(_survey(tmp_path)), "--bit-depth", "40"])
+def test_bad_flag_value_is_a_usage_error(tmp_path, make_tiny_survey):
+    result = runner.invoke(app, ["check", str(make_tiny_survey(tmp_path)), "--bit-depth", "40"])
     assert result.exit_code == 2 and "Traceback" not in result.output
 
 
@@ -102,8 +94,8 @@ def test_inspect_rejects_a_file_that_is_not_a_model(tmp_path):
     assert len(result.output.strip().splitlines()) == 1
 
 
-def test_absurd_values_are_refused(tmp_path):
-    root = _survey(tmp_path)
+def test_absurd_values_are_refused(tmp_path, make_tiny_survey):
+    root = make_tiny_survey(tmp_path)
     for args in (["--bins", "0"], ["--target-std", "-1"], ["--mode", "magic"],
                  ["--grid", "0"]):
         result = runner.invoke(app, ["-q", "fit", str(root), *args])
@@ -145,8 +137,8 @@ def _int_image(root):
 
 @pytest.mark.parametrize("breaks", [_truncate, _range_of_other_size, _duplicate_stem,
                                     _negative_range, _int_image])
-def test_bad_survey_is_one_line_and_writes_nothing(tmp_path, breaks):
-    root = _survey(tmp_path / "survey")
+def test_bad_survey_is_one_line_and_writes_nothing(tmp_path, breaks, make_tiny_survey):
+    root = make_tiny_survey(tmp_path / "survey")
     expected = breaks(root)
     before = sorted(p.relative_to(root) for p in root.rglob("*"))
     # --strict: an unreadable image is an error, not a skipped image
@@ -158,8 +150,8 @@ def test_bad_survey_is_one_line_and_writes_nothing(tmp_path, breaks):
     assert sorted(p.relative_to(root) for p in root.rglob("*")) == before
 
 
-def test_an_unreadable_image_is_skipped_with_a_warning_unless_strict(tmp_path):
-    root = _survey(tmp_path / "survey")
+def test_an_unreadable_image_is_skipped_with_a_warning_unless_strict(tmp_path, make_tiny_survey):
+    root = make_tiny_survey(tmp_path / "survey")
     expected = _truncate(root)
     result = runner.invoke(app, ["fit", str(root), "--mode", "pixel"])
     assert result.exit_code == 0, result.output

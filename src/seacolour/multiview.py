@@ -149,20 +149,41 @@ def read_rig(path: str | os.PathLike) -> Rig:
         raise ValueError(f"{path}: not a rig file ({exc})") from None
 
 
+@njit(cache=True, nogil=True)
+def _strobe_light(x, n, positions, axes, p, min_cos, weight, reach):
+    """For a surface point ``x`` with normal ``n`` (camera frame), each strobe's
+    ``w_k = beam cos / r_k²`` into ``weight`` and its distance ``r_k`` into ``reach``."""
+    for s in range(positions.shape[0]):
+        r2 = 0.0
+        for k in range(3):
+            r2 += (x[k] - positions[s, k]) ** 2
+        r = math.sqrt(r2)
+        along = 0.0
+        facing = 0.0
+        for k in range(3):
+            unit = (x[k] - positions[s, k]) / r
+            along += unit * axes[s, k]
+            facing -= unit * n[k]
+        along = max(along, 0.0)
+        beam = along * along if p == 2.0 else along ** p
+        weight[s] = beam * max(facing, min_cos) / r2
+        reach[s] = r
+
+
+@njit(cache=True, nogil=True)
+def _light_kernel(points, normals, positions, axes, p, min_cos, w, r):
+    for i in range(points.shape[0]):
+        _strobe_light(points[i], normals[i], positions, axes, p, min_cos, w[:, i], r[:, i])
+
+
 def _light(points: np.ndarray, normals: np.ndarray, rig: Rig
            ) -> tuple[np.ndarray, np.ndarray]:
     """Per strobe ``w_k = beam cos / r²`` and ``r_k`` for camera-frame points, ``(K, M)``."""
     w = np.empty((len(rig.positions), len(points)))
     r = np.empty_like(w)
-    for k, (pos, axis) in enumerate(zip(rig.positions, rig.axes, strict=True)):
-        v = points - pos
-        rk = np.linalg.norm(v, axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            unit = v / rk[:, None]
-            beam = np.clip(unit @ axis, 0.0, None) ** rig.beam_exponent
-            cos = np.maximum(-np.einsum("ij,ij->i", unit, normals), _MIN_COS)
-            w[k] = beam * cos / (rk * rk)
-        r[k] = rk
+    _light_kernel(np.ascontiguousarray(points, dtype=np.float64),
+                  np.ascontiguousarray(normals, dtype=np.float64), rig.positions, rig.axes,
+                  float(rig.beam_exponent), _MIN_COS, w, r)
     return w, r
 
 
@@ -676,26 +697,13 @@ def _reflectance_kernel(image, ranges, rays, log_a, b, back, kappa, positions, a
             for k in range(3):
                 n[k] *= sign / norm
             # Geometry of each strobe once (it does not depend on the channel).
-            for s in range(positions.shape[0]):
-                r2 = 0.0
-                for k in range(3):
-                    r2 += (x[k] - positions[s, k]) ** 2
-                r = math.sqrt(r2)
-                along = 0.0
-                facing = 0.0
-                for k in range(3):
-                    unit = (x[k] - positions[s, k]) / r
-                    along += unit * axes[s, k]
-                    facing -= unit * n[k]
-                along = max(along, 0.0)
-                beam = along * along if p == 2.0 else along ** p
-                weight[s] = beam * max(facing, min_cos) / r2
-                reach[s] = r + d  # light path: strobe to surface, surface to camera
+            _strobe_light(x, n, positions, axes, p, min_cos, weight, reach)
             scatter = 1.0 - math.exp(-kappa * d)
             for ch in range(3):
                 gain = 0.0
                 for s in range(positions.shape[0]):
-                    gain += weight[s] * math.exp(log_a[v, u, ch] - b[ch] * reach[s])
+                    # light path: strobe to surface (reach), surface to camera (d)
+                    gain += weight[s] * math.exp(log_a[v, u, ch] - b[ch] * (reach[s] + d))
                 signal = image[v, u, ch] - back[ch] * scatter
                 out[v, u, ch] = signal / gain if gain > 0 else np.nan
 

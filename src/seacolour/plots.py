@@ -721,21 +721,15 @@ def plot_illumination(model: str | os.PathLike | CorrectionParams, out: str | os
 
 
 def _render_illumination(params: CorrectionParams, path: Path) -> Path:
-    from seacolour.multiview import _bilinear_weights
-
     mv = params.multiview
-
-    w, h = min(params.width, 320), min(params.height, 240)
-    jj, ii = np.meshgrid((np.arange(w) + 0.5) * params.width / w,
-                         (np.arange(h) + 0.5) * params.height / h)
-    vals, (rows, cols) = _bilinear_weights(np.column_stack([jj.ravel(), ii.ravel()]),
-                                           params.height, params.width,
-                                           mv.illumination.shape[1::-1])
+    # The map every correction uses, thinned to at most ~320 px across for display.
+    step = max(1, -(-params.width // 320))
+    log_a = mv.log_illumination()[::step, ::step]
+    h, w = log_a.shape[:2]
     fig = _figure(3 * _MAP_WIDTH, _MAP_WIDTH * h / w + 1.2)
     axes = fig.subplots(1, 3)
     for ch, ax in enumerate(axes):
-        node = mv.illumination[..., ch].ravel()
-        level = np.exp(np.bincount(rows, vals * node[cols], minlength=w * h)).reshape(h, w)
+        level = np.exp(log_a[..., ch])
         shown = ax.imshow(level / level.max(), cmap="magma", vmin=0, vmax=1,
                           extent=(0, params.width, params.height, 0))
         ax.set_title(f"{CHANNELS[ch]}: b = {mv.attenuation[ch]:.3f}, "
