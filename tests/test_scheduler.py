@@ -3,6 +3,7 @@
 import os
 import signal
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -133,6 +134,9 @@ def test_a_worker_killed_mid_run_changes_nothing(sim_survey, tmp_path, cluster, 
     def kill_once(done, total):
         if not killed.is_set():
             killed.set()
+            # After a cycle of the scheduler's memory manager (2 s), which drops the extra
+            # replicas of data held on several workers: the shared inputs must survive it.
+            time.sleep(2.5)
             _kill_one_worker(client)
 
     if stage == "fit":

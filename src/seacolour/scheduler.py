@@ -253,12 +253,22 @@ def _on_local(spec, workers, func, jobs, shared, combine, weights, progress):
     return list(results) if combine is None else results[0]
 
 
+def _shared(obj):
+    return obj
+
+
 def _on_cluster(client, func, jobs, shared, combine, weights, progress):
+    import dask
     from distributed import as_completed
 
-    # Wrapped in a list: scatter would split a dict, list or tuple into one future each.
-    args = [client.scatter([obj], broadcast=True, hash=False)[0] for obj in shared]
     token = uuid.uuid4().hex
+    # Shared arguments enter the graph once each, as the result of a task, and not by
+    # scatter: the scheduler recomputes a task's result when the worker holding it dies, but
+    # scattered data is lost with its worker, and the memory manager drops the replicas of
+    # a broadcast. The graph carrying them is big on purpose (a model at full resolution).
+    with dask.config.set({"distributed.admin.large-graph-warning-threshold": "2GB"}):
+        args = [client.submit(_shared, obj, key=f"seacolour-{token}-shared-{k}", pure=False)
+                for k, obj in enumerate(shared)]
     tally = _Tally(weights, progress)
     if combine is None:
         leaves = [client.submit(func, job, *args, key=f"seacolour-{token}-{i}", pure=False)
