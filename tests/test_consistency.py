@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from seacolour.consistency import (
     ConsistencyResult,
     VertexMap,
+    compare_regions,
     consistency_survey,
     vertex_stats,
     vertex_variance,
@@ -101,6 +102,32 @@ def sim_consistency(sim_survey, tmp_path_factory):
     return result, calls
 
 
+def test_compare_regions_counts_the_regions_where_a_set_is_lower():
+    # A 4 x 4 lattice on a 2 x 2 m square; set "a" is lower on the left half and equal to
+    # "b" on the right, so it is lower in half of the regions until one region holds all.
+    g = np.array([0.25, 0.75, 1.25, 1.75])
+    xx, yy = np.meshgrid(g, g)
+    vertices = np.column_stack([xx.ravel(), yy.ravel(), np.zeros(16)])
+    b = np.ones(16)
+    a = np.where(vertices[:, 0] < 1.0, 0.5, 1.0)
+    a[0] = np.nan  # a vertex that does not count in one set
+    rows = compare_regions(vertices, {"a": a, "b": b}, [4, 2, 1])
+    assert [r["cells"] for r in rows] == [4, 2, 1]
+    assert [r["size"] for r in rows] == pytest.approx([0.375, 0.75, 1.5])
+    assert [r["regions"] for r in rows] == [15, 4, 1]
+    assert rows[0]["lower_than"] == {"a": {"b": pytest.approx(7 / 15)}, "b": {"a": 0.0}}
+    assert rows[1]["lower_than"]["a"]["b"] == 0.5
+    assert rows[2]["lower_than"] == {"a": {"b": 1.0}, "b": {"a": 0.0}}
+    empty = compare_regions(vertices, {"a": np.full(16, np.nan), "b": b}, [2])
+    assert empty[0]["regions"] == 0 and empty[0]["lower_than"]["a"]["b"] is None
+    with pytest.raises(ValueError, match=r"variance of 'b' must have shape \(16,\)"):
+        compare_regions(vertices, {"a": a, "b": b[:3]}, [2])
+    with pytest.raises(ValueError, match="cells must hold positive integers, got 0"):
+        compare_regions(vertices, {"a": a}, [0])
+    with pytest.raises(ValueError, match=r"vertices must be a \(V, 3\) array"):
+        compare_regions(vertices[:, :2], {"a": a}, [2])
+
+
 def test_truth_albedo_is_far_more_consistent_than_raw(sim_consistency):
     result, _ = sim_consistency
     albedo, raw = result.sets["albedo"].summary, result.sets["raw"].summary
@@ -121,7 +148,8 @@ def test_outputs_read_back(sim_consistency, sim_survey):
     assert isinstance(result, ConsistencyResult)
     out = result.out_dir
     assert {p.name for p in out.iterdir()} == {"albedo.ply", "raw.ply", "consistency.json",
-                                               "consistency_map.png", "views_map.png"}
+                                               "consistency_map.png", "views_map.png",
+                                               "regions.png"}
     assert calls[-1] == (96, 96) and [d for d, _ in calls] == sorted(d for d, _ in calls)
     vertices, faces = read_mesh(sim_survey.survey / "mesh.ply")
     for name, item in result.sets.items():
@@ -143,7 +171,14 @@ def test_outputs_read_back(sim_consistency, sim_survey):
     # The foundation metric is evaluate_survey's, unchanged.
     assert raw["inconsistency_index"] == evaluate_survey(
         sim_survey.survey, sim_survey.survey / "images")["inconsistency_index"]
-    for name in ("consistency_map.png", "views_map.png"):
+    # The finest regions are the map's cells, then twice as large each time.
+    regions = summary["regions"]
+    assert [r["cells"] for r in regions] == [128, 64, 32, 16, 8, 4, 2]
+    assert regions[0]["lower_than"]["raw"]["albedo"] == pytest.approx(
+        result.fraction_lower("raw", "albedo"))
+    assert regions[0]["size"] == pytest.approx(result.grid.cell_size)
+    assert [r["size"] for r in regions] == sorted(r["size"] for r in regions)
+    for name in ("consistency_map.png", "views_map.png", "regions.png"):
         image = cv2.imread(str(out / name))
         assert image is not None and image.shape[0] > 200 and image.std() > 10
 
@@ -195,10 +230,15 @@ def corrected_run(tmp_path_factory):
 def test_attenuation_correction_lowers_the_variance_across_the_map(corrected_run):
     pixel = corrected_run.sets["pixel"].summary
     attenuation = corrected_run.sets["attenuation"].summary
-    # Measured (seed 0): mean 0.0029 vs 0.0058, median 0.0017 vs 0.0022, 67% of 0.45 m cells.
+    # Measured (seed 0): mean 0.0026 vs 0.0058, median 0.0016 vs 0.0021; lower in 69% of
+    # the 0.54 m regions, 77% of 1.1 m, 75% of 2.2 m, 88% of 4.3 m and all four 8.7 m ones.
     assert attenuation["mean_variance"] < 0.7 * pixel["mean_variance"]
     assert attenuation["median_variance"] < 0.9 * pixel["median_variance"]
     assert corrected_run.fraction_lower("attenuation", "pixel") >= 0.6
+    regions = [r["lower_than"]["attenuation"]["pixel"] for r in
+               corrected_run.summary["regions"]]
+    assert regions[0] == corrected_run.fraction_lower("attenuation", "pixel")
+    assert regions[-1] == 1.0 and min(regions[1:]) > regions[0]
     # The regions that pixel-wise correction leaves inconsistent (altitude changes) are
     # where attenuation correction gains most: the worst tenth of the cells.
     cells = {name: item.cell_variance[np.isfinite(item.cell_variance)]

@@ -494,3 +494,53 @@ def test_robust_fit_resists_colour_at_a_biased_range():
     assert abs(red_robust - 0.4) < 0.1 < abs(red_plain - 0.4), (red_plain, red_robust)
     for name in ("a_star", "b", "c", "sigma_r", "r2"):
         assert np.isfinite(getattr(robust, name)).all()
+
+
+def _contrast_by_range(sim, stats, fit) -> np.ndarray:
+    """(3 channels, 3 range terciles near -> far): slope of the corrected intensity against
+    the true albedo in each tercile, over the slope on all pixels."""
+    from pathlib import Path
+
+    from seacolour.correct import correct_image, correction_params
+    from seacolour.survey.contract import discover_survey
+    from seacolour.survey.io import read_image, read_range
+
+    params = correction_params(stats, fit=fit)
+    ys, albedos, ranges = [], [], []
+    for item in discover_survey(sim.survey).items:
+        albedo = read_image(sim.truth / "albedo" / f"{Path(item.image).stem}.tif")
+        d = read_range(item.range)
+        seen = np.isfinite(d) & (albedo.sum(axis=-1) > 0)
+        ys.append(correct_image(read_image(item.image), d, params)[seen])
+        albedos.append(albedo[seen])
+        ranges.append(d[seen])
+    y, albedo, d = (np.concatenate(v) for v in (ys, albedos, ranges))
+    terciles = np.quantile(d, [0, 1 / 3, 2 / 3, 1])
+    out = np.empty((3, 3))
+    for ch in range(3):
+        overall = np.polyfit(albedo[:, ch], y[:, ch], 1)[0]
+        for k, (lo, hi) in enumerate(zip(terciles[:-1], terciles[1:], strict=True)):
+            part = (d >= lo) & (d <= hi)
+            out[ch, k] = np.polyfit(albedo[part, ch], y[part, ch], 1)[0] / overall
+    return out
+
+
+def test_non_negative_offset_keeps_corrected_contrast_from_drifting_with_range(sim_survey):
+    # On the physical simulator the strobes' inverse-square fall-off is not an exponential;
+    # with c free, the fit bends the curve with a negative c, and Eq. 22's sigma_x(d) =
+    # (mu_x(d) - c) sigma_R then gives the far pixels too little contrast and the near ones
+    # too much. Measured (24 images, 160x120): near-far drift R/G/B 0.06/0.05/0.00 with
+    # c >= 0 (the default) against 0.36/0.21/0.07 with c in [-1, 1].
+    from seacolour.pipeline import survey_stats
+    from seacolour.survey.contract import discover_survey
+
+    stats = survey_stats(discover_survey(sim_survey.survey).items).stats
+    physical = fit_attenuation(stats)
+    assert physical.options["c_bounds"] == [0.0, 1.0] and physical.c.min() >= 0
+    free = fit_attenuation(stats, c_bounds=(-1.0, 1.0))
+    assert free.c.min() < 0
+    drift = {name: np.abs(s[:, 0] - s[:, 2]) for name, s in
+             (("physical", _contrast_by_range(sim_survey, stats, physical)),
+              ("free", _contrast_by_range(sim_survey, stats, free)))}
+    assert drift["physical"].max() < 0.12
+    assert drift["physical"].sum() < 0.4 * drift["free"].sum()

@@ -640,8 +640,30 @@ def consistency(
         result = consistency_survey(survey, sets, out, min_views=min_views,
                                     options=image_options(bit_depth, bayer, srgb),
                                     overwrite=overwrite, progress=bar)
+    _print_regions(result.summary["regions"], list(result.sets))
     for name, path in result.files.items():
         typer.echo(f"{name}: {path}")
+
+
+def _print_regions(regions: list[dict], names: list[str]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from seacolour.consistency import later_pairs
+
+    pairs = later_pairs(names)
+    if not pairs:
+        return
+    table = Table(title="regions where a set's mean variance is lower (fraction)")
+    table.add_column("region side", justify="right")
+    table.add_column("regions", justify="right")
+    for a, b in pairs:
+        table.add_column(f"{a} < {b}", justify="right")
+    for row in regions:
+        cells = [row["lower_than"][a][b] for a, b in pairs]
+        table.add_row(f"{row['size']:.3g}", str(row["regions"]),
+                      *("-" if f is None else f"{f:.2f}" for f in cells))
+    Console().print(table)
 
 
 @app.command()

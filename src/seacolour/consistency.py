@@ -32,10 +32,22 @@ Summaries use the vertices seen by at least ``min_views`` (3) images.
   as the paper's Fig. 9 shows standard deviations);
 * ``views_map.png``: the mean number of views per cell (one panel when every set has the same
   views, as usual, else one per set);
+* ``regions.png``: the fraction of regions where each set's variance is lower than each
+  other's, against the side of the regions (see below);
 * ``consistency.json``: per set the mean and median per-vertex variance, the vertices with
   ``>= min_views`` views, the fraction of map cells where the set's variance is lower than
   each other set's, and the foundation metric of :func:`seacolour.evaluate.evaluate_survey`
-  (``inconsistency_index``).
+  (``inconsistency_index``); and ``regions``, the same comparison on coarser and coarser
+  regions (:func:`compare_regions`).
+
+Why several region sizes: a vertex's variance across views has a floor that no correction
+removes - sensor noise, and the fine texture sampled at a different resolution and
+sub-pixel position in every view - and that floor scales with the contrast the correction
+gives the region. Where every view of a region sees it at nearly the same range (a patch
+crossed by one transect at constant altitude), the corrections differ by little more than
+that floor, so which one is lower in a small region is partly chance; the systematic
+differences (altitude changes, the far and near parts of the frames) show over larger
+regions.
 
 The ground plane is world x-y when the surface's normal (its least principal axis) is within
 30 degrees of world z, as in a survey frame; otherwise the surface's two principal axes.
@@ -71,6 +83,7 @@ DEFAULT_MAP_CELLS = 128
 JSON_NAME = "consistency.json"
 MAP_NAME = "consistency_map.png"
 VIEWS_MAP_NAME = "views_map.png"
+REGIONS_NAME = "regions.png"
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 __all__ = [
@@ -79,7 +92,9 @@ __all__ = [
     "ConsistencyResult",
     "SetConsistency",
     "VertexMap",
+    "compare_regions",
     "consistency_survey",
+    "later_pairs",
     "vertex_stats",
     "vertex_variance",
 ]
@@ -192,6 +207,74 @@ class VertexMap:
         return out.reshape(self.shape)
 
 
+def _fraction_lower(a: np.ndarray, b: np.ndarray) -> float:
+    """Fraction of the entries finite in both where ``a < b`` (NaN when there are none)."""
+    both = np.isfinite(a) & np.isfinite(b)
+    if not both.any():
+        return float("nan")
+    return float(np.mean(a[both] < b[both]))
+
+
+def compare_regions(vertices: np.ndarray, variance: Mapping[str, np.ndarray],
+                    cells: Sequence[int]) -> list[dict]:
+    """Which set is more consistent, region by region, for several region sizes.
+
+    For each entry of ``cells`` the ground plane is cut into square regions,
+    ``cells`` of them along the longer side of the footprint (:meth:`VertexMap.of`); a
+    region's value is the mean variance of its vertices, and for every ordered pair of sets
+    the fraction of the regions with data in both where the first is lower is reported.
+
+    Parameters
+    ----------
+    vertices : numpy.ndarray
+        ``(V, 3)`` vertex positions.
+    variance : dict of str to numpy.ndarray
+        Set name -> ``(V,)`` per-vertex variance, NaN for vertices that do not count.
+    cells : sequence of int
+        Regions along the longer side, one comparison per value (each >= 1).
+
+    Returns
+    -------
+    list of dict
+        Per entry of ``cells``: ``cells``, ``size`` (region side, world units),
+        ``regions`` (regions with data in every set) and ``lower_than`` (``{a: {b:
+        fraction}}``; None where no region has data in both).
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ValueError(f"vertices must be a (V, 3) array, got shape {vertices.shape}")
+    values = {}
+    for name, var in variance.items():
+        var = np.asarray(var, dtype=np.float64)
+        if var.shape != (len(vertices),):
+            raise ValueError(f"variance of {name!r} must have shape ({len(vertices)},), got "
+                             f"{var.shape}")
+        values[name] = var
+    rows = []
+    for n in cells:
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"cells must hold positive integers, got {n!r}")
+        grid = VertexMap.of(vertices, int(n))
+        means = {name: grid.mean(var) for name, var in values.items()}
+        every = np.logical_and.reduce([np.isfinite(m) for m in means.values()])
+        rows.append({
+            "cells": int(n),
+            "size": grid.cell_size,
+            "regions": int(every.sum()),
+            "lower_than": {a: {b: _finite(_fraction_lower(means[a], means[b]))
+                               for b in means if b != a} for a in means},
+        })
+    return rows
+
+
+def _region_cells(map_cells: int) -> list[int]:
+    """The map's cells, then regions twice as large each time, down to 2 along a side."""
+    cells = [int(map_cells)]
+    while cells[-1] // 2 >= 2:
+        cells.append(cells[-1] // 2)
+    return cells
+
+
 # --------------------------------------------------------------------------------------------
 # Results
 # --------------------------------------------------------------------------------------------
@@ -252,7 +335,8 @@ class ConsistencyResult:
         The map grid shared by all sets.
     min_views : int
     files : dict of str to Path
-        ``"json"``, ``"map"``, ``"views_map"`` and ``"mesh:<set>"`` for each set's PLY.
+        ``"json"``, ``"map"``, ``"views_map"``, ``"regions"`` and ``"mesh:<set>"`` for
+        each set's PLY.
     summary : dict
         The content of ``consistency.json``.
     """
@@ -269,11 +353,7 @@ class ConsistencyResult:
 
         NaN when no cell has data in both.
         """
-        va, vb = self.sets[a].cell_variance, self.sets[b].cell_variance
-        both = np.isfinite(va) & np.isfinite(vb)
-        if not both.any():
-            return float("nan")
-        return float(np.mean(va[both] < vb[both]))
+        return _fraction_lower(self.sets[a].cell_variance, self.sets[b].cell_variance)
 
 
 # --------------------------------------------------------------------------------------------
@@ -349,6 +429,39 @@ def _views_map_png(panels: Sequence[tuple[str, np.ndarray]], grid: VertexMap) ->
     return _figure_png(draw)
 
 
+def later_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
+    """``(later, earlier)`` pairs of set names: each correction against those listed before it
+    (raw, then pixel, then attenuation: "is the later one better?")."""
+    names = list(names)
+    return [(a, b) for i, a in enumerate(names) for b in names[:i]]
+
+
+def _regions_png(regions: Sequence[dict], names: Sequence[str]) -> bytes:
+    def draw(fig) -> None:
+        fig.set_size_inches(6.4, 3.8)
+        ax = fig.subplots()
+        sizes = [row["size"] for row in regions]
+        pairs = later_pairs(names)
+        for a, b in pairs:
+            fraction = [row["lower_than"][a][b] for row in regions]
+            ax.plot(sizes, [np.nan if f is None else f for f in fraction], "o-",
+                    label=f"{a} lower than {b}")
+        if pairs:
+            ax.legend(fontsize=8)
+        else:
+            ax.text(0.5, 0.5, "one image set: nothing to compare", ha="center",
+                    transform=ax.transAxes)
+        ax.axhline(0.5, color="0.6", lw=0.8, ls="--")
+        ax.set_xscale("log")
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel("region side (world units)")
+        ax.set_ylabel("fraction of regions")
+        ax.set_title("Where each correction is more consistent, by region size", fontsize=10)
+        ax.grid(alpha=0.3)
+
+    return _figure_png(draw)
+
+
 def _mesh_ply(vertices: np.ndarray, faces: np.ndarray, variance: np.ndarray,
               views: np.ndarray, vmax: float) -> bytes:
     import matplotlib
@@ -407,7 +520,7 @@ def consistency_survey(survey: str | os.PathLike,
         "pixel": RUN/compare/pixel, "attenuation": RUN/images}``. Names become file names.
     out_dir : path-like
         Output folder (created): ``<set>.ply`` per set, ``consistency_map.png``,
-        ``views_map.png``, ``consistency.json``.
+        ``views_map.png``, ``regions.png``, ``consistency.json``.
     mesh : path-like, optional
         A mesh in the SfM world frame instead of the survey's.
     min_views : int
@@ -454,7 +567,7 @@ def consistency_survey(survey: str | os.PathLike,
     out_dir = Path(out_dir)
     meshes = {name: out_dir / f"{name}.ply" for name in sets}
     outputs = [*meshes.values(), out_dir / MAP_NAME, out_dir / VIEWS_MAP_NAME,
-               out_dir / JSON_NAME]
+               out_dir / REGIONS_NAME, out_dir / JSON_NAME]
     check_new_files(outputs, overwrite)
 
     opened = {}
@@ -526,6 +639,10 @@ def consistency_survey(survey: str | os.PathLike,
             other: _finite(result.fraction_lower(name, other)) for other in results
             if other != name}
 
+    regions = compare_regions(
+        vertices, {name: np.where(r.views >= min_views, r.variance, np.nan)
+                   for name, r in results.items()}, _region_cells(map_cells))
+
     # One colour scale for every panel and mesh: a high percentile, so that the few sharp
     # peaks (registration errors, occlusion edges) do not wash the maps out.
     cells = np.concatenate([np.sqrt(r.cell_variance[np.isfinite(r.cell_variance)])
@@ -545,6 +662,8 @@ def consistency_survey(survey: str | os.PathLike,
         panels = [(name, r.cell_views) for name, r in results.items()]
     result.files["views_map"] = write_bytes_atomic(out_dir / VIEWS_MAP_NAME,
                                                    _views_map_png(panels, grid))
+    result.files["regions"] = write_bytes_atomic(out_dir / REGIONS_NAME,
+                                                 _regions_png(regions, list(results)))
     result.summary = {
         "survey": str(root.root),
         "mesh": str(mesh_path),
@@ -555,6 +674,7 @@ def consistency_survey(survey: str | os.PathLike,
                 "extent": list(grid.extent), "std_colour_max": vmax,
                 "cell_value": "sqrt(mean variance of the cell's vertices)"},
         "sets": {name: r.summary for name, r in results.items()},
+        "regions": regions,
     }
     result.files["json"] = write_bytes_atomic(
         out_dir / JSON_NAME,

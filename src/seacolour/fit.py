@@ -564,7 +564,7 @@ def _cell_moments(stats: SurveyStats) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0, 5.0),
-                    c_bounds: tuple[float, float] = (-1.0, 1.0), min_count: int = 30,
+                    c_bounds: tuple[float, float] = (0.0, 1.0), min_count: int = 30,
                     min_bins: int = 4, min_spread: float = 0.25, min_r2: float = 0.5,
                     search_points: int = 16, robust: bool = False,
                     mapper: Mapper | None = None, row_chunk: int = 16) -> AttenuationFit:
@@ -620,7 +620,16 @@ def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0,
         cap of 5/m is well above the effective attenuation (water plus the spreading of
         the vehicle's lights) of surveys at 1-5 m.
     c_bounds : (float, float), optional
-        Plausible offsets ``c`` in intensity units (images in [0, 1]); a constraint.
+        Plausible offsets ``c`` in intensity units (images in [0, 1]); a constraint. The
+        default keeps ``c >= 0``: in Eq. 7 ``c`` is the light that does not depend on the
+        reflectance (backscatter, ambient light), which cannot be negative in linear
+        images. A negative ``c`` is the three-parameter curve bending to follow a fall-off
+        that is not exactly exponential (the strobes' inverse-square spreading), and it
+        corrupts Eq. 22: :math:`\sigma_x(d) = (\mu_x(d) - c) \sigma_R` then overstates the
+        spread far away and understates it close up, so corrected contrast drifts with
+        range (measured on the simulator: the contrast error halves with ``c >= 0``, see
+        the README). Pass e.g. ``(-1, 1)`` for images with a black level subtracted too
+        far.
     min_count : int, optional
         Least range samples per cell.
     min_bins : int, optional
