@@ -13,10 +13,11 @@ from seacolour.consistency import (
     VertexMap,
     compare_regions,
     consistency_survey,
+    region_variance,
     vertex_stats,
     vertex_variance,
 )
-from seacolour.evaluate import evaluate_survey, visible_points
+from seacolour.evaluate import PointStats, evaluate_survey, visible_points
 from seacolour.ranges import RayCaster, cast_view
 from seacolour.sfm import Camera, View, read_mesh
 from seacolour.survey import SurveyError
@@ -102,15 +103,54 @@ def sim_consistency(sim_survey, tmp_path_factory):
     return result, calls
 
 
-def test_compare_regions_counts_the_regions_where_a_set_is_lower():
-    # A 4 x 4 lattice on a 2 x 2 m square; set "a" is lower on the left half and equal to
-    # "b" on the right, so it is lower in half of the regions until one region holds all.
+def _lattice_stats(spread: np.ndarray, texture: np.ndarray, views: int = 3) -> PointStats:
+    """Per-vertex sums of ``views`` samples ``texture + spread * e`` (e = -1, 0, 1, ...):
+    vertex means ``texture``, variance across views ``spread**2`` (ddof=1, 3 views)."""
+    e = np.linspace(-1.0, 1.0, views)
+    samples = texture[:, None, None] + spread[:, None, None] * e[None, :, None]
+    samples = np.repeat(samples, 3, axis=2)
+    return PointStats(np.full(len(texture), views), samples.sum(axis=1),
+                      (samples ** 2).sum(axis=1))
+
+
+def _lattice() -> np.ndarray:
     g = np.array([0.25, 0.75, 1.25, 1.75])
     xx, yy = np.meshgrid(g, g)
-    vertices = np.column_stack([xx.ravel(), yy.ravel(), np.zeros(16)])
-    b = np.ones(16)
-    a = np.where(vertices[:, 0] < 1.0, 0.5, 1.0)
-    a[0] = np.nan  # a vertex that does not count in one set
+    return np.column_stack([xx.ravel(), yy.ravel(), np.zeros(16)])
+
+
+def test_region_variance_is_the_variance_and_its_share_of_the_texture():
+    vertices = _lattice()
+    texture = 0.5 + 0.1 * np.sin(np.arange(16.0))
+    stats = _lattice_stats(np.full(16, 0.1), texture)
+    grid = VertexMap.of(vertices, 1)
+    variance, relative = region_variance(grid, stats)
+    assert variance.shape == relative.shape == (1, 1)
+    assert variance[0, 0] == pytest.approx(0.01)
+    assert relative[0, 0] == pytest.approx(0.01 / np.var(texture, ddof=1))
+    # Scaling every intensity by k scales the variance by k^2 and leaves the share alone:
+    # flattening a region's contrast is not consistency.
+    flat = PointStats(stats.count, 0.25 * stats.sum, 0.0625 * stats.sumsq)
+    variance_flat, relative_flat = region_variance(grid, flat)
+    assert variance_flat[0, 0] == pytest.approx(0.0625 * variance[0, 0])
+    assert relative_flat[0, 0] == pytest.approx(relative[0, 0])
+    # Too few vertices for a texture variance (4 per region < MIN_REGION_VERTICES); a
+    # region without texture has no relative variance either.
+    assert np.isnan(region_variance(VertexMap.of(vertices, 2), stats)[1]).all()
+    assert np.isnan(region_variance(grid, _lattice_stats(np.full(16, 0.1),
+                                                         np.full(16, 0.5)))[1]).all()
+    with pytest.raises(ValueError, match="stats has 3 points but the grid 16 vertices"):
+        region_variance(grid, PointStats.zeros(3))
+
+
+def test_compare_regions_counts_the_regions_where_a_set_is_lower():
+    # Set "a" disagrees half as much as "b" between views on the left half of the square
+    # and as much on the right, so it is lower in half of the regions until one holds all.
+    vertices = _lattice()
+    texture = 0.5 + 0.1 * np.sin(np.arange(16.0))
+    b = _lattice_stats(np.full(16, 0.1), texture)
+    a = _lattice_stats(np.where(vertices[:, 0] < 1.0, 0.05, 0.1), texture)
+    a.count[0] = 2  # seen by too few images to count
     rows = compare_regions(vertices, {"a": a, "b": b}, [4, 2, 1])
     assert [r["cells"] for r in rows] == [4, 2, 1]
     assert [r["size"] for r in rows] == pytest.approx([0.375, 0.75, 1.5])
@@ -118,10 +158,12 @@ def test_compare_regions_counts_the_regions_where_a_set_is_lower():
     assert rows[0]["lower_than"] == {"a": {"b": pytest.approx(7 / 15)}, "b": {"a": 0.0}}
     assert rows[1]["lower_than"]["a"]["b"] == 0.5
     assert rows[2]["lower_than"] == {"a": {"b": 1.0}, "b": {"a": 0.0}}
-    empty = compare_regions(vertices, {"a": np.full(16, np.nan), "b": b}, [2])
-    assert empty[0]["regions"] == 0 and empty[0]["lower_than"]["a"]["b"] is None
-    with pytest.raises(ValueError, match=r"variance of 'b' must have shape \(16,\)"):
-        compare_regions(vertices, {"a": a, "b": b[:3]}, [2])
+    # The relative variance needs MIN_REGION_VERTICES per region: only the whole square.
+    assert [r["relative_regions"] for r in rows] == [0, 0, 1]
+    assert rows[0]["relative_lower_than"]["a"]["b"] is None
+    assert rows[2]["relative_lower_than"] == {"a": {"b": 1.0}, "b": {"a": 0.0}}
+    with pytest.raises(ValueError, match="stats of 'b' must be a PointStats of 16 points"):
+        compare_regions(vertices, {"a": a, "b": PointStats.zeros(3)}, [2])
     with pytest.raises(ValueError, match="cells must hold positive integers, got 0"):
         compare_regions(vertices, {"a": a}, [0])
     with pytest.raises(ValueError, match=r"vertices must be a \(V, 3\) array"):
@@ -149,7 +191,7 @@ def test_outputs_read_back(sim_consistency, sim_survey):
     out = result.out_dir
     assert {p.name for p in out.iterdir()} == {"albedo.ply", "raw.ply", "consistency.json",
                                                "consistency_map.png", "views_map.png",
-                                               "regions.png"}
+                                               "relative_map.png", "regions.png"}
     assert calls[-1] == (96, 96) and [d for d, _ in calls] == sorted(d for d, _ in calls)
     vertices, faces = read_mesh(sim_survey.survey / "mesh.ply")
     for name, item in result.sets.items():
@@ -178,7 +220,14 @@ def test_outputs_read_back(sim_consistency, sim_survey):
         result.fraction_lower("raw", "albedo"))
     assert regions[0]["size"] == pytest.approx(result.grid.cell_size)
     assert [r["size"] for r in regions] == sorted(r["size"] for r in regions)
-    for name in ("consistency_map.png", "views_map.png", "regions.png"):
+    assert set(regions[0]) == {"cells", "size", "regions", "lower_than", "relative_regions",
+                               "relative_lower_than"}
+    assert summary["relative_map"]["cell_size"] == pytest.approx(regions[2]["size"])
+    # The true albedo differs between views by resampling only: a small share of its
+    # texture; raw images by attenuation and lighting, about as much as the texture.
+    assert summary["sets"]["albedo"]["median_relative_variance"] < \
+        0.25 * raw["median_relative_variance"]
+    for name in ("consistency_map.png", "views_map.png", "relative_map.png", "regions.png"):
         image = cv2.imread(str(out / name))
         assert image is not None and image.shape[0] > 200 and image.std() > 10
 
@@ -239,6 +288,14 @@ def test_attenuation_correction_lowers_the_variance_across_the_map(corrected_run
                corrected_run.summary["regions"]]
     assert regions[0] == corrected_run.fraction_lower("attenuation", "pixel")
     assert regions[-1] == 1.0 and min(regions[1:]) > regions[0]
+    # Where pixel-wise correction has the lower variance, it is mostly by leaving the far
+    # parts of the frames dim and flat; as a share of each region's contrast, attenuation
+    # is lower almost everywhere. Measured: 93%, 96%, 98% and 100% of the regions from 0.54
+    # to 8.7 m; median relative variance 0.15 vs 0.51.
+    relative = [r["relative_lower_than"]["attenuation"]["pixel"] for r in
+                corrected_run.summary["regions"]]
+    assert min(relative) >= 0.85 and relative[-2:] == [1.0, 1.0]
+    assert attenuation["median_relative_variance"] < 0.5 * pixel["median_relative_variance"]
     # The regions that pixel-wise correction leaves inconsistent (altitude changes) are
     # where attenuation correction gains most: the worst tenth of the cells.
     cells = {name: item.cell_variance[np.isfinite(item.cell_variance)]

@@ -418,3 +418,24 @@ def test_report_in_a_real_browser(report):
             assert errors == []
         finally:
             browser.close()
+
+
+def test_region_comparison_becomes_a_table(run, tmp_path):
+    light = _light_run(run, tmp_path / "run")
+    maps = light / "consistency"
+    maps.mkdir()
+    lower = {"raw": {"pixel": 0.3, "attenuation": 0.25},
+             "pixel": {"raw": 0.7, "attenuation": 0.36},
+             "attenuation": {"raw": 0.75, "pixel": 0.64}}
+    relative = {"raw": {"pixel": 0.2, "attenuation": 0.1},
+                "pixel": {"raw": 0.8, "attenuation": 0.08},
+                "attenuation": {"raw": 0.9, "pixel": None}}
+    (maps / "consistency.json").write_text(json.dumps({"regions": [
+        {"cells": 128, "size": 0.117, "regions": 9826, "lower_than": lower,
+         "relative_regions": 0, "relative_lower_than": relative}]}))
+    text = write_report(light).read_text()
+    assert "Regions where a set is more consistent" in text
+    assert "<th>pixel &lt; raw</th><th>attenuation &lt; raw</th>" \
+           "<th>attenuation &lt; pixel</th>" in text
+    assert "<td>0.117</td><td>9,826</td><td>0.700 / 0.800</td><td>0.750 / 0.900</td>" \
+           "<td>0.640 / –</td>" in text

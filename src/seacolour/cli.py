@@ -654,15 +654,20 @@ def _print_regions(regions: list[dict], names: list[str]) -> None:
     pairs = later_pairs(names)
     if not pairs:
         return
-    table = Table(title="regions where a set's mean variance is lower (fraction)")
+    table = Table(title="fraction of regions where a set is lower: variance / relative "
+                        "variance")
     table.add_column("region side", justify="right")
     table.add_column("regions", justify="right")
     for a, b in pairs:
         table.add_column(f"{a} < {b}", justify="right")
+
+    def fraction(value: float | None) -> str:
+        return "-" if value is None else f"{value:.2f}"
+
     for row in regions:
-        cells = [row["lower_than"][a][b] for a, b in pairs]
         table.add_row(f"{row['size']:.3g}", str(row["regions"]),
-                      *("-" if f is None else f"{f:.2f}" for f in cells))
+                      *(f"{fraction(row['lower_than'][a][b])} / "
+                        f"{fraction(row['relative_lower_than'][a][b])}" for a, b in pairs))
     Console().print(table)
 
 

@@ -32,13 +32,14 @@ Summaries use the vertices seen by at least ``min_views`` (3) images.
   as the paper's Fig. 9 shows standard deviations);
 * ``views_map.png``: the mean number of views per cell (one panel when every set has the same
   views, as usual, else one per set);
-* ``regions.png``: the fraction of regions where each set's variance is lower than each
-  other's, against the side of the regions (see below);
+* ``relative_map.png``: the relative variance (see below) per region of 4 x 4 map cells;
+* ``regions.png``: the fraction of regions where each set's variance (and relative
+  variance) is lower than each other's, against the side of the regions (see below);
 * ``consistency.json``: per set the mean and median per-vertex variance, the vertices with
   ``>= min_views`` views, the fraction of map cells where the set's variance is lower than
   each other set's, and the foundation metric of :func:`seacolour.evaluate.evaluate_survey`
   (``inconsistency_index``); and ``regions``, the same comparison on coarser and coarser
-  regions (:func:`compare_regions`).
+  regions, for the variance and the relative variance (:func:`compare_regions`).
 
 Why several region sizes: a vertex's variance across views has a floor that no correction
 removes - sensor noise, and the fine texture sampled at a different resolution and
@@ -47,7 +48,10 @@ gives the region. Where every view of a region sees it at nearly the same range 
 crossed by one transect at constant altitude), the corrections differ by little more than
 that floor, so which one is lower in a small region is partly chance; the systematic
 differences (altitude changes, the far and near parts of the frames) show over larger
-regions.
+regions. And a correction that leaves a region dim and flat (the per-pixel grey world does
+so far from the camera) has a low variance there without being more consistent: the
+**relative variance** (:func:`region_variance`), the variance across views as a share of
+the variance of the region's texture, compares sets without rewarding lost contrast.
 
 The ground plane is world x-y when the surface's normal (its least principal axis) is within
 30 degrees of world z, as in a survey frame; otherwise the surface's two principal axes.
@@ -83,7 +87,11 @@ DEFAULT_MAP_CELLS = 128
 JSON_NAME = "consistency.json"
 MAP_NAME = "consistency_map.png"
 VIEWS_MAP_NAME = "views_map.png"
+RELATIVE_MAP_NAME = "relative_map.png"
 REGIONS_NAME = "regions.png"
+#: Fewest counted vertices a region needs for its relative variance (its texture variance
+#: is estimated from them).
+MIN_REGION_VERTICES = 8
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 __all__ = [
@@ -93,6 +101,7 @@ __all__ = [
     "SetConsistency",
     "VertexMap",
     "compare_regions",
+    "region_variance",
     "consistency_survey",
     "later_pairs",
     "vertex_stats",
@@ -215,55 +224,103 @@ def _fraction_lower(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.mean(a[both] < b[both]))
 
 
-def compare_regions(vertices: np.ndarray, variance: Mapping[str, np.ndarray],
-                    cells: Sequence[int]) -> list[dict]:
+def region_variance(grid: VertexMap, stats: PointStats, min_views: int = DEFAULT_MIN_VIEWS
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Per region of ``grid``: the mean per-vertex variance, and the relative variance.
+
+    The **relative variance** of a region is, per channel, the mean variance across views
+    of its vertices over the variance across the region of the vertices' mean intensities
+    (the texture), averaged over R, G and B: the disagreement between views as a share of
+    the region's contrast. Unlike the variance, it does not reward a correction for
+    flattening a region's contrast (a correction that made every pixel 0.5 would have zero
+    variance); it is unchanged when a region's intensities are all scaled by one factor.
+
+    Parameters
+    ----------
+    grid : VertexMap
+        The regions.
+    stats : PointStats
+        Per-vertex sums of one image set (:func:`vertex_stats`), on ``grid``'s vertices.
+    min_views : int
+        Fewest views a vertex needs to count.
+
+    Returns
+    -------
+    variance, relative : numpy.ndarray
+        ``(rows, cols)``; NaN where a region has no counted vertex (``variance``) or fewer
+        than :data:`MIN_REGION_VERTICES` of them or no texture (``relative``).
+    """
+    if len(stats) != len(grid.cell):
+        raise ValueError(f"stats has {len(stats)} points but the grid {len(grid.cell)} "
+                         "vertices")
+    counted = stats.count >= min_views
+    per_vertex = stats.variance(ddof=1)
+    variance = grid.mean(per_vertex.mean(axis=1), counted)
+    n = np.bincount(grid.cell[counted], minlength=variance.size).reshape(grid.shape)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = stats.sum / np.maximum(stats.count, 1)[:, None]
+        shares = []
+        for ch in range(stats.channels):
+            texture = grid.mean(mean[:, ch] ** 2, counted) - grid.mean(mean[:, ch], counted) ** 2
+            # Unbiased across the region's vertices, like the variance across views.
+            texture = texture * n / np.maximum(n - 1, 1)
+            shares.append(grid.mean(per_vertex[:, ch], counted) / texture)
+        relative = np.mean(shares, axis=0)
+    relative[(n < MIN_REGION_VERTICES) | ~np.isfinite(relative)] = np.nan
+    return variance, relative
+
+
+def compare_regions(vertices: np.ndarray, stats: Mapping[str, PointStats],
+                    cells: Sequence[int], min_views: int = DEFAULT_MIN_VIEWS) -> list[dict]:
     """Which set is more consistent, region by region, for several region sizes.
 
     For each entry of ``cells`` the ground plane is cut into square regions,
-    ``cells`` of them along the longer side of the footprint (:meth:`VertexMap.of`); a
-    region's value is the mean variance of its vertices, and for every ordered pair of sets
-    the fraction of the regions with data in both where the first is lower is reported.
+    ``cells`` of them along the longer side of the footprint (:meth:`VertexMap.of`), and
+    for every ordered pair of sets the fraction of the regions with data in both where the
+    first has the lower variance (and the lower relative variance, see
+    :func:`region_variance`) is reported.
 
     Parameters
     ----------
     vertices : numpy.ndarray
         ``(V, 3)`` vertex positions.
-    variance : dict of str to numpy.ndarray
-        Set name -> ``(V,)`` per-vertex variance, NaN for vertices that do not count.
+    stats : dict of str to PointStats
+        Set name -> per-vertex sums on ``vertices`` (:func:`vertex_stats`).
     cells : sequence of int
         Regions along the longer side, one comparison per value (each >= 1).
+    min_views : int
+        Fewest views a vertex needs to count.
 
     Returns
     -------
     list of dict
         Per entry of ``cells``: ``cells``, ``size`` (region side, world units),
-        ``regions`` (regions with data in every set) and ``lower_than`` (``{a: {b:
-        fraction}}``; None where no region has data in both).
+        ``regions`` (regions with a variance in every set), ``lower_than`` (``{a: {b:
+        fraction}}``, None where no region has data in both), and ``relative_regions``
+        and ``relative_lower_than``, the same for the relative variance.
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     if vertices.ndim != 2 or vertices.shape[1] != 3:
         raise ValueError(f"vertices must be a (V, 3) array, got shape {vertices.shape}")
-    values = {}
-    for name, var in variance.items():
-        var = np.asarray(var, dtype=np.float64)
-        if var.shape != (len(vertices),):
-            raise ValueError(f"variance of {name!r} must have shape ({len(vertices)},), got "
-                             f"{var.shape}")
-        values[name] = var
+    for name, item in stats.items():
+        if not isinstance(item, PointStats) or len(item) != len(vertices):
+            raise ValueError(f"stats of {name!r} must be a PointStats of {len(vertices)} "
+                             f"points, got {item!r:.60}")
     rows = []
     for n in cells:
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"cells must hold positive integers, got {n!r}")
         grid = VertexMap.of(vertices, int(n))
-        means = {name: grid.mean(var) for name, var in values.items()}
-        every = np.logical_and.reduce([np.isfinite(m) for m in means.values()])
-        rows.append({
-            "cells": int(n),
-            "size": grid.cell_size,
-            "regions": int(every.sum()),
-            "lower_than": {a: {b: _finite(_fraction_lower(means[a], means[b]))
-                               for b in means if b != a} for a in means},
-        })
+        both = {name: region_variance(grid, item, min_views) for name, item in stats.items()}
+        row: dict = {"cells": int(n), "size": grid.cell_size}
+        for key, k in (("", 0), ("relative_", 1)):
+            values = {name: pair[k] for name, pair in both.items()}
+            every = np.logical_and.reduce([np.isfinite(v) for v in values.values()])
+            row[f"{key}regions"] = int(every.sum())
+            row[f"{key}lower_than"] = {
+                a: {b: _finite(_fraction_lower(values[a], values[b])) for b in values
+                    if b != a} for a in values}
+        rows.append(row)
     return rows
 
 
@@ -335,8 +392,8 @@ class ConsistencyResult:
         The map grid shared by all sets.
     min_views : int
     files : dict of str to Path
-        ``"json"``, ``"map"``, ``"views_map"``, ``"regions"`` and ``"mesh:<set>"`` for
-        each set's PLY.
+        ``"json"``, ``"map"``, ``"views_map"``, ``"relative_map"``, ``"regions"`` and
+        ``"mesh:<set>"`` for each set's PLY.
     summary : dict
         The content of ``consistency.json``.
     """
@@ -379,54 +436,57 @@ def _panel_size(grid: VertexMap, panels: int) -> tuple[float, float]:
     return panels * width + 1.2, max(2.4, width * rows / cols + 0.9)
 
 
-def _std_map_png(result_sets: Sequence[SetConsistency], grid: VertexMap, vmax: float,
-                 min_views: int) -> bytes:
+def _maps_png(panels: Sequence[tuple[str, np.ndarray]], grid: VertexMap, *, colormap: str,
+              vmax: float, label: str, title: str, extend: str = "neither") -> bytes:
+    """Top-down maps side by side with one colour scale: ``(panel title, (rows, cols))``."""
     import matplotlib
 
-    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.85")
-
-    def draw(fig) -> None:
-        fig.set_size_inches(*_panel_size(grid, len(result_sets)))
-        axes = fig.subplots(1, len(result_sets), squeeze=False)[0]
-        image = None
-        for ax, item in zip(axes, result_sets, strict=True):
-            std = np.sqrt(item.cell_variance)
-            image = ax.imshow(std, origin="lower", extent=grid.extent, cmap=cmap, vmin=0.0,
-                              vmax=vmax, interpolation="nearest")
-            mean = item.summary.get("mean_variance")
-            label = "n/a" if mean is None else f"{math.sqrt(mean):.4f}"
-            ax.set_title(f"{item.name}\nRMS std {label}", fontsize=10)
-            ax.set_aspect("equal")
-            ax.tick_params(labelsize=7)
-        fig.colorbar(image, ax=list(axes), shrink=0.85,
-                     label="std across views (normalised intensity)")
-        fig.suptitle(f"Texture inconsistency per region (vertices seen by >= {min_views} "
-                     "images)", fontsize=11)
-
-    return _figure_png(draw)
-
-
-def _views_map_png(panels: Sequence[tuple[str, np.ndarray]], grid: VertexMap) -> bytes:
-    import matplotlib
-
-    cmap = matplotlib.colormaps["magma"].with_extremes(bad="0.85")
-    vmax = max(1.0, max(float(np.nanmax(v)) if np.isfinite(v).any() else 0.0
-                        for _, v in panels))
+    cmap = matplotlib.colormaps[colormap].with_extremes(bad="0.85")
 
     def draw(fig) -> None:
         fig.set_size_inches(*_panel_size(grid, len(panels)))
         axes = fig.subplots(1, len(panels), squeeze=False)[0]
         image = None
-        for ax, (name, views) in zip(axes, panels, strict=True):
-            image = ax.imshow(views, origin="lower", extent=grid.extent, cmap=cmap, vmin=0.0,
-                              vmax=vmax, interpolation="nearest")
+        for ax, (name, values) in zip(axes, panels, strict=True):
+            image = ax.imshow(values, origin="lower", extent=grid.extent, cmap=cmap,
+                              vmin=0.0, vmax=vmax, interpolation="nearest")
             ax.set_title(name, fontsize=10)
             ax.set_aspect("equal")
             ax.tick_params(labelsize=7)
-        fig.colorbar(image, ax=list(axes), shrink=0.85, label="mean number of views")
-        fig.suptitle("Overlapping views per region", fontsize=11)
+        fig.colorbar(image, ax=list(axes), shrink=0.85, label=label, extend=extend)
+        fig.suptitle(title, fontsize=11)
 
     return _figure_png(draw)
+
+
+def _std_map_png(result_sets: Sequence[SetConsistency], grid: VertexMap, vmax: float,
+                 min_views: int) -> bytes:
+    panels = []
+    for item in result_sets:
+        mean = item.summary.get("mean_variance")
+        label = "n/a" if mean is None else f"{math.sqrt(mean):.4f}"
+        panels.append((f"{item.name}\nRMS std {label}", np.sqrt(item.cell_variance)))
+    return _maps_png(panels, grid, colormap="viridis", vmax=vmax,
+                     label="std across views (normalised intensity)",
+                     title=f"Texture inconsistency per region (vertices seen by >= {min_views} "
+                           "images)")
+
+
+def _relative_map_png(panels: Sequence[tuple[str, np.ndarray]], grid: VertexMap) -> bytes:
+    # 1 is where the views disagree as much as the texture varies: the scale stops there.
+    titles = [(f"{name}\nmedian {np.nanmedian(v):.3f}" if np.isfinite(v).any() else name, v)
+              for name, v in panels]
+    return _maps_png(titles, grid, colormap="viridis", vmax=1.0, extend="max",
+                     label="variance across views / variance of the texture",
+                     title=f"Relative inconsistency per {grid.cell_size:.2g} region (share of "
+                           "the region's contrast that views disagree on)")
+
+
+def _views_map_png(panels: Sequence[tuple[str, np.ndarray]], grid: VertexMap) -> bytes:
+    vmax = max(1.0, max(float(np.nanmax(v)) if np.isfinite(v).any() else 0.0
+                        for _, v in panels))
+    return _maps_png(panels, grid, colormap="magma", vmax=vmax, label="mean number of views",
+                     title="Overlapping views per region")
 
 
 def later_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
@@ -437,27 +497,32 @@ def later_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
 
 
 def _regions_png(regions: Sequence[dict], names: Sequence[str]) -> bytes:
+    pairs = later_pairs(names)
+
     def draw(fig) -> None:
-        fig.set_size_inches(6.4, 3.8)
-        ax = fig.subplots()
+        fig.set_size_inches(11.0, 3.9)
+        axes = fig.subplots(1, 2, sharey=True)
         sizes = [row["size"] for row in regions]
-        pairs = later_pairs(names)
-        for a, b in pairs:
-            fraction = [row["lower_than"][a][b] for row in regions]
-            ax.plot(sizes, [np.nan if f is None else f for f in fraction], "o-",
-                    label=f"{a} lower than {b}")
+        for ax, key, title in ((axes[0], "lower_than", "variance across views"),
+                               (axes[1], "relative_lower_than",
+                                "relative variance (share of the region's contrast)")):
+            for a, b in pairs:
+                fraction = [row[key][a][b] for row in regions]
+                ax.plot(sizes, [np.nan if f is None else f for f in fraction], "o-",
+                        label=f"{a} lower than {b}")
+            if not pairs:
+                ax.text(0.5, 0.5, "one image set: nothing to compare", ha="center",
+                        transform=ax.transAxes)
+            ax.axhline(0.5, color="0.6", lw=0.8, ls="--")
+            ax.set_xscale("log")
+            ax.set_ylim(0, 1.02)
+            ax.set_xlabel("region side (world units)")
+            ax.set_title(title, fontsize=10)
+            ax.grid(alpha=0.3)
+        axes[0].set_ylabel("fraction of regions")
         if pairs:
-            ax.legend(fontsize=8)
-        else:
-            ax.text(0.5, 0.5, "one image set: nothing to compare", ha="center",
-                    transform=ax.transAxes)
-        ax.axhline(0.5, color="0.6", lw=0.8, ls="--")
-        ax.set_xscale("log")
-        ax.set_ylim(0, 1.02)
-        ax.set_xlabel("region side (world units)")
-        ax.set_ylabel("fraction of regions")
-        ax.set_title("Where each correction is more consistent, by region size", fontsize=10)
-        ax.grid(alpha=0.3)
+            axes[1].legend(fontsize=8)
+        fig.suptitle("Where each image set is more consistent, by region size", fontsize=11)
 
     return _figure_png(draw)
 
@@ -520,7 +585,7 @@ def consistency_survey(survey: str | os.PathLike,
         "pixel": RUN/compare/pixel, "attenuation": RUN/images}``. Names become file names.
     out_dir : path-like
         Output folder (created): ``<set>.ply`` per set, ``consistency_map.png``,
-        ``views_map.png``, ``regions.png``, ``consistency.json``.
+        ``views_map.png``, ``relative_map.png``, ``regions.png``, ``consistency.json``.
     mesh : path-like, optional
         A mesh in the SfM world frame instead of the survey's.
     min_views : int
@@ -567,7 +632,7 @@ def consistency_survey(survey: str | os.PathLike,
     out_dir = Path(out_dir)
     meshes = {name: out_dir / f"{name}.ply" for name in sets}
     outputs = [*meshes.values(), out_dir / MAP_NAME, out_dir / VIEWS_MAP_NAME,
-               out_dir / REGIONS_NAME, out_dir / JSON_NAME]
+               out_dir / RELATIVE_MAP_NAME, out_dir / REGIONS_NAME, out_dir / JSON_NAME]
     check_new_files(outputs, overwrite)
 
     opened = {}
@@ -639,9 +704,17 @@ def consistency_survey(survey: str | os.PathLike,
             other: _finite(result.fraction_lower(name, other)) for other in results
             if other != name}
 
-    regions = compare_regions(
-        vertices, {name: np.where(r.views >= min_views, r.variance, np.nan)
-                   for name, r in results.items()}, _region_cells(map_cells))
+    regions = compare_regions(vertices, {name: r.stats for name, r in results.items()},
+                              _region_cells(map_cells), int(min_views))
+    # The relative variance needs a texture variance per region, so its map has regions of
+    # 4 x 4 map cells (on a survey mesh, tens to hundreds of vertices each).
+    relative_grid = VertexMap.of(vertices, max(2, int(map_cells) // 4))
+    relative = {name: region_variance(relative_grid, r.stats, int(min_views))[1]
+                for name, r in results.items()}
+    for name, item in results.items():
+        values = relative[name][np.isfinite(relative[name])]
+        item.summary["median_relative_variance"] = (float(np.median(values)) if values.size
+                                                    else None)
 
     # One colour scale for every panel and mesh: a high percentile, so that the few sharp
     # peaks (registration errors, occlusion edges) do not wash the maps out.
@@ -662,6 +735,8 @@ def consistency_survey(survey: str | os.PathLike,
         panels = [(name, r.cell_views) for name, r in results.items()]
     result.files["views_map"] = write_bytes_atomic(out_dir / VIEWS_MAP_NAME,
                                                    _views_map_png(panels, grid))
+    result.files["relative_map"] = write_bytes_atomic(
+        out_dir / RELATIVE_MAP_NAME, _relative_map_png(list(relative.items()), relative_grid))
     result.files["regions"] = write_bytes_atomic(out_dir / REGIONS_NAME,
                                                  _regions_png(regions, list(results)))
     result.summary = {
@@ -673,6 +748,11 @@ def consistency_survey(survey: str | os.PathLike,
         "map": {"cell_size": grid.cell_size, "shape": list(grid.shape),
                 "extent": list(grid.extent), "std_colour_max": vmax,
                 "cell_value": "sqrt(mean variance of the cell's vertices)"},
+        "relative_map": {"cell_size": relative_grid.cell_size,
+                         "shape": list(relative_grid.shape),
+                         "cell_value": "mean over R, G, B of the mean variance across views "
+                                       "of the region's vertices over the variance of their "
+                                       "mean intensities"},
         "sets": {name: r.summary for name, r in results.items()},
         "regions": regions,
     }

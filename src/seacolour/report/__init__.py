@@ -283,6 +283,38 @@ def _flatten(obj: object, prefix: str = "") -> list[tuple[str, str]]:
     return [(prefix, _fmt(obj))]
 
 
+def _regions_table(regions: object) -> str:
+    """consistency.json's ``regions``: per region size, the fraction of regions where each
+    set is lower than each set listed before it (variance / relative variance)."""
+    from seacolour.consistency import later_pairs
+
+    if not isinstance(regions, list) or not regions or not all(
+            isinstance(r, dict) and isinstance(r.get("lower_than"), dict) for r in regions):
+        return ""
+    pairs = later_pairs(list(regions[0]["lower_than"]))
+    if not pairs:
+        return ""
+
+    def cell(row: dict, a: str, b: str) -> str:
+        values = [row.get(key, {}).get(a, {}).get(b) for key in
+                  ("lower_than", "relative_lower_than")]
+        return " / ".join(_fmt(v) for v in values)
+
+    head = "".join(f"<th>{_e(a)} &lt; {_e(b)}</th>" for a, b in pairs)
+    body = "\n".join(
+        f'<tr><td>{_fmt(row.get("size"))}</td><td>{_fmt(row.get("regions"))}</td>'
+        + "".join(f"<td>{cell(row, a, b)}</td>" for a, b in pairs) + "</tr>"
+        for row in regions)
+    return ("<h3>Regions where a set is more consistent</h3>"
+            "<p>Fraction of the regions of each size (side in world units) where the first "
+            "set has the lower variance across views / the lower relative variance (the "
+            "variance as a share of the region's texture variance, which does not reward a "
+            "correction for flattening contrast).</p>"
+            f'<div class="table-scroll"><table class="consistency"><thead><tr>'
+            f"<th>region side</th><th>regions</th>{head}</tr></thead>"
+            f"<tbody>\n{body}\n</tbody></table></div>")
+
+
 def _consistency(run_dir: Path, page: _Page) -> str:
     folder = run_dir / "consistency"
     if not folder.is_dir():
@@ -296,6 +328,7 @@ def _consistency(run_dir: Path, page: _Page) -> str:
         except (OSError, UnicodeDecodeError, ValueError) as exc:
             notes.append(f"<code>{_e(summary_path)}</code> is unreadable ({_e(exc)}).")
         else:
+            parts.append(_regions_table(summary.get("regions")))
             rows = _flatten(summary)[:200]
             table = "\n".join(f'<tr><td class="name"><code>{_e(k)}</code></td><td>{v}</td></tr>'
                               for k, v in rows)
