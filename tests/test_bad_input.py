@@ -347,7 +347,9 @@ def range_unknown_everywhere(root, model):
     _unknown_everywhere(root)
     return (_all(root, model, ("evaluate",), "images: no surface point was seen by at least 3")
             + _all(root, model, ("consistency",), "images: no vertex of",
-                   "mesh.ply was seen by at least 3"))
+                   "mesh.ply was seen by at least 3")
+            + _all(root, model, ("texture", "texture-obj"), "images: none of the 6 images sees",
+                   "mesh.ply", "nothing written"))
 
 
 def range_unknown_everywhere_fit(root, model):
@@ -464,6 +466,19 @@ def model_missing(root, model):
                      root.parent / "out"], "nope.npz: no such model file")]
 
 
+def model_is_a_folder(root, model):
+    run = root.parent / "run"
+    run.mkdir()
+    shutil.copy(model, run / "model.npz")
+    empty = root.parent / "empty"
+    empty.mkdir()
+    out = ["--out", root.parent / "out"]
+    return [refused(["correct", root, "--model", run, *out],
+                    "run: is a folder, not a model file; did you mean", "run/model.npz?"),
+            refused(["correct", root, "--model", empty, *out],
+                    "empty: is a folder, not a model file")]
+
+
 def model_not_a_model_in_run_folder(root, model):
     run = root.parent / "run"
     run.mkdir()
@@ -499,8 +514,8 @@ def mesh_of_zero_area(root, model):
         "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
         "property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
         "end_header\n0 0 0\n0 0 0\n0 0 0\n3 0 1 2\n")
-    return _all(root, model, ("texture-obj", "evaluate", "consistency"), "mesh.ply:",
-                "zero surface area")
+    return _all(root, model, ("texture", "texture-obj", "evaluate", "consistency"),
+                "mesh.ply:", "zero surface area")
 
 
 def mesh_option_missing(root, model):
@@ -540,7 +555,9 @@ def simulate_values(root, model):
 def fit_values(root, model):
     fit = ["fit", root]
     return [usage([*fit, "--bins", "0"], "--bins"),
+            usage([*fit, "--bins", "100000"], "--bins"),
             usage([*fit, "--grid", "0"], "--grid"),
+            usage([*fit, "--grid", "1000"], "--grid"),
             usage([*fit, "--sample", "-1"], "--sample"),
             usage([*fit, "--workers", "0"], "--workers"),
             usage([*fit, "--bit-depth", "4"], "--bit-depth"),
@@ -549,7 +566,8 @@ def fit_values(root, model):
             usage([*fit, "--target-mean", "nan"], "--target-mean"),
             refused([*fit, "--target-std", "-1"], "target_std must be finite and > 0, got -1.0"),
             refused([*fit, "--target-std", "0"], "target_std must be finite and > 0, got 0.0"),
-            refused([*fit, "--target-std", "inf"], "target_std must be finite and > 0"),
+            usage([*fit, "--target-std", "inf"], "--target-std"),
+            usage([*fit, "--target-std", "0.9"], "--target-std"),
             refused([*fit, "--mode", "magic"],
                     "mode must be one of greyworld, pixel, attenuation, multiview, got 'magic'"),
             refused([*fit, "--bayer", "XYZW"], "bayer must be one of RGGB, BGGR, GRBG, GBRG")]
@@ -646,6 +664,7 @@ def evaluate_values(root, model):
                 root.parent / "metrics.json"]
     return [usage([*evaluate, "--points", "0"], "--points"),
             usage([*evaluate, "--points", "-5"], "--points"),
+            usage([*evaluate, "--points", "100000000"], "--points"),
             usage([*evaluate, "--bit-depth", "17"], "--bit-depth")]
 
 
@@ -666,7 +685,7 @@ CASES = [pytest.param(func, id=func.__name__) for func in (
     images_option_missing, images_option_matching_no_view,
     model_of_other_image_size, model_future_version, model_other_format, model_text_file,
     model_is_an_image, model_npz_without_header, model_missing,
-    model_not_a_model_in_run_folder,
+    model_not_a_model_in_run_folder, model_is_a_folder,
     sfm_matches_no_image,
     mesh_without_faces_ranges, mesh_without_faces, mesh_of_zero_area, mesh_option_missing,
     simulate_values, fit_values, correct_values, run_values, ranges_values, sfm_values,
@@ -714,6 +733,8 @@ def test_partial_model_overlap_warns_and_continues(survey):
     assert "4 range maps written" in text
     assert "2 images are not in the model and got no range map: img_0000.png, " \
            "img_0001.png" in text
+    assert "2 images of the model have no file in images/ (ignored): ghost_0000.png, " \
+           "ghost_0001.png" in text
     after = snapshot(survey)
     new = sorted(set(after) - set(before))
     assert [p for p in new if not p.startswith("seacolour")] == [

@@ -241,7 +241,8 @@ def evaluate(
                                                "(from `simulate`).")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the metrics here.")
                         ] = None,
-    points: Annotated[int, typer.Option(min=1, help="Surface points to sample.")] = 20000,
+    points: Annotated[int, typer.Option(min=1, max=5_000_000,
+                                        help="Surface points to sample.")] = 20000,
     seed: Annotated[int, typer.Option(help="Seed of the point sample.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --json file.")] = False,
     bit_depth: BitDepth = None,
@@ -302,6 +303,10 @@ def check(
                f"mesh: {found.mesh.name if found.mesh else 'no'}")
 
 
+def _some(names: list[str], most: int = 10) -> str:
+    return ", ".join(names[:most]) + (" ..." if len(names) > most else "")
+
+
 def _report_ranges(result) -> None:
     typer.echo(f"{len(result.written)} range maps written ({result.method}"
                + (f", engine {result.engine}" if result.engine else "")
@@ -309,11 +314,13 @@ def _report_ranges(result) -> None:
                                            " (pass --scale FACTOR if you know metres per unit)"))
     if result.missing_from_model:
         log.warning("%d images are not in the model and got no range map: %s",
-                    len(result.missing_from_model), ", ".join(result.missing_from_model[:10])
-                    + (" ..." if len(result.missing_from_model) > 10 else ""))
+                    len(result.missing_from_model), _some(result.missing_from_model))
+    if result.not_in_survey:
+        log.warning("%d images of the model have no file in images/ (ignored): %s",
+                    len(result.not_in_survey), _some(result.not_in_survey))
     if result.empty:
         log.warning("%d range maps are all unknown (no surface in view): %s",
-                    len(result.empty), ", ".join(result.empty[:10]))
+                    len(result.empty), _some(result.empty))
     for note in result.notes:
         log.info("%s", note)
 
@@ -448,11 +455,16 @@ RigOpt = Annotated[Path | None, typer.Option(
          "default a symmetric pair is fitted.")]
 TargetMean = Annotated[float, typer.Option("--target-mean", min=0.0, max=1.0,
                                            help="Desired mean of every channel.")]
-TargetStd = Annotated[float, typer.Option("--target-std", help="Desired standard deviation "
-                                          "of every channel.")]
-Bins = Annotated[int, typer.Option(min=1, help="Range bins of the attenuation statistics.")]
-Grid = Annotated[int, typer.Option(min=1, help="Pixel stride of the attenuation statistics; "
-                                   "parameter maps are interpolated back to full resolution.")]
+TargetStd = Annotated[float, typer.Option("--target-std", max=0.5,
+                                          help="Desired standard deviation of every channel "
+                                               "(beyond 0.5 most pixels would clip).")]
+# Upper bounds keep the statistics in memory: at 1360x1024, 256 bins take 1.6 GB at grid 4.
+Bins = Annotated[int, typer.Option(min=1, max=256,
+                                   help="Range bins of the attenuation statistics.")]
+Grid = Annotated[int, typer.Option(min=1, max=64,
+                                   help="Pixel stride of the attenuation statistics; "
+                                        "parameter maps are interpolated back to full "
+                                        "resolution.")]
 Sample = Annotated[int, typer.Option(min=0, help="Statistics from a seeded random subsample "
                                      "of at most this many images (0: all images).")]
 Format = Annotated[str, typer.Option("--format", help="png16, tif16 or jpg8.")]

@@ -39,6 +39,8 @@ __all__ = ["FORMAT", "VERSION", "load_model", "model_summary", "save_model"]
 
 FORMAT = "seacolour-model"
 VERSION = 1
+#: The model's file name where a stage picks it (``SURVEY/seacolour/``, a run folder).
+MODEL_NAME = "model.npz"
 
 _FIT_ARRAYS = ("a_star", "b", "c", "sigma_r", "r2", "reason")
 
@@ -157,6 +159,10 @@ def load_model(path: str | os.PathLike,
             exp_h, exp_w = (int(v) for v in expect_size)
         except (TypeError, ValueError):
             raise ValueError(f"expect_size must be (height, width), got {expect_size!r}") from None
+    if path.is_dir():
+        inside = path / MODEL_NAME
+        hint = f"; did you mean {inside}?" if inside.is_file() else ""
+        raise ValueError(f"{path}: is a folder, not a model file{hint}")
     if not path.is_file():
         raise ValueError(f"{path}: no such model file")
     try:

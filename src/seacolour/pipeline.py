@@ -35,7 +35,7 @@ from seacolour.correct import (
 )
 from seacolour.fit import check_target, fit_attenuation
 from seacolour.journal import Journal, file_digest, fingerprint
-from seacolour.model import load_model, save_model
+from seacolour.model import MODEL_NAME, load_model, save_model
 from seacolour.progress import Progress
 from seacolour.scheduler import Scheduler, job_chunks
 from seacolour.stats import SurveyStats, accumulate, merge, range_bin_edges
@@ -56,7 +56,6 @@ log = logging.getLogger(__name__)
 DEFAULT_GRID = 4
 DEFAULT_BINS = 32
 DEFAULT_SAMPLE = 200
-MODEL_NAME = "model.npz"
 _EDGE_SAMPLE = 24  # range maps read to choose the bin edges
 
 

@@ -1036,6 +1036,14 @@ def _texels_per_unit(views: Sequence[View], loader_ranges: Callable[[View], np.n
     return min(1.0 / float(np.median(footprints)), cap)
 
 
+def _require_seen(colours: SurfaceColours, image_set: SurveyImages, mesh: Path) -> None:
+    """A model no image saw would be all black: refuse it rather than write it."""
+    if len(colours) and colours.unseen == len(colours):
+        raise SurveyError(f"{image_set.images_dir}: none of the {colours.images} images sees "
+                          f"any point of {mesh} (do the range maps and poses belong to this "
+                          "mesh?); nothing written")
+
+
 def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
                   out: str | os.PathLike, *, mesh: str | os.PathLike | None = None,
                   max_views: int = DEFAULT_MAX_VIEWS, texture_size: int | None = None,
@@ -1088,8 +1096,9 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
     Raises
     ------
     SurveyError
-        No SfM model, no mesh, a missing or empty ``images_dir``, no range maps, or an image or
-        range map whose size does not match its camera; the message names the path.
+        No SfM model, no mesh or one of zero area, a missing or empty ``images_dir``, no range
+        maps, an image or range map whose size does not match its camera, or no point of the
+        mesh seen by any image; the message names the path.
     ValueError
         An unsupported suffix, bad parameters, or an output file that exists (without
         ``overwrite``).
@@ -1113,19 +1122,20 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
         raise SurveyError(f"{image_set.survey.root}: no mesh.ply or mesh.obj; pass a mesh "
                           "to texture")
     vertices, faces = read_mesh(mesh_path)
+    area = _surface_area(vertices, faces)
+    if not area > 0:
+        raise SurveyError(f"{mesh_path}: mesh has zero surface area")
 
     if out.suffix.lower() == ".ply":
         colours = vertex_colours(vertices, faces, views, image_set, max_views=max_views,
                                  progress=progress, scheduler=scheduler)
+        _require_seen(colours, image_set, mesh_path)
         note = (f"seacolour texture: {colours.unseen} of {len(colours)} vertices seen by no "
                 f"image (black); {colours.images} images")
         write_bytes_atomic(out, _ply_bytes(vertices, faces, colours.to_uint8(), note))
         return TextureResult(out, (out,), "vertex", len(colours), colours.unseen,
                              colours.images)
 
-    area = _surface_area(vertices, faces)
-    if not area > 0:
-        raise SurveyError(f"{mesh_path}: mesh has zero surface area")
     density = _texels_per_unit(views, image_set.load_ranges, area, texture_size)
     try:
         atlas = build_atlas(vertices, faces, texels_per_unit=density)
@@ -1138,6 +1148,7 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
     texel_normals = sum(bary[:, k:k + 1] * normals[corners[:, k]] for k in range(3))
     colours = point_colours(points, texel_normals, views, image_set, max_views=max_views,
                             progress=progress, scheduler=scheduler)
+    _require_seen(colours, image_set, mesh_path)
     texture = np.zeros((atlas.height * atlas.width, 3), np.float32)
     texture[flat] = colours.colours
     mask = np.zeros(atlas.height * atlas.width, bool)

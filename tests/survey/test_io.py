@@ -10,6 +10,7 @@ import tifffile
 from seacolour.survey.io import (
     ImageOptions,
     SurveyError,
+    image_size,
     read_image,
     read_range,
     srgb_to_linear,
@@ -71,6 +72,17 @@ def test_value_above_bit_depth_is_an_error(tmp_path):
                      photometric="rgb")
     with pytest.raises(SurveyError, match=r"a\.tif.*does not fit --bit-depth 12"):
         read_image(tmp_path / "a.tif", ImageOptions(bit_depth=12))
+
+
+def test_planar_rgb_tiff_reads_like_the_interleaved_one(tmp_path):
+    data = np.arange(4 * 5 * 3, dtype=np.uint16).reshape(4, 5, 3) * 1000
+    tifffile.imwrite(tmp_path / "contig.tif", data, photometric="rgb", planarconfig="contig")
+    tifffile.imwrite(tmp_path / "planar.tif", np.moveaxis(data, -1, 0), photometric="rgb",
+                     planarconfig="separate")
+    planar = read_image(tmp_path / "planar.tif")
+    assert planar.shape == (4, 5, 3)
+    np.testing.assert_array_equal(planar, read_image(tmp_path / "contig.tif"))
+    assert image_size(tmp_path / "planar.tif") == (5, 4)
 
 
 def test_float_tiff_is_taken_as_is(tmp_path, rgb):

@@ -121,9 +121,16 @@ def _decode_tiff(path: Path) -> np.ndarray:
     import tifffile
 
     try:
-        return np.asarray(tifffile.imread(path))
+        with tifffile.TiffFile(path) as tif:
+            page = tif.pages[0]
+            arr = np.asarray(page.asarray())
+            separate = page.planarconfig == tifffile.PLANARCONFIG.SEPARATE
     except Exception as exc:  # tifffile raises many types for broken files
         raise UnreadableFileError(f"{path}: corrupt or unreadable TIFF ({exc})") from None
+    # Planar ("separate") colour TIFFs store one plane per channel: samples come first.
+    if separate and arr.ndim == 3 and arr.shape[0] in (3, 4):
+        arr = np.moveaxis(arr, 0, -1)
+    return arr
 
 
 def read_image(path: str | os.PathLike, options: ImageOptions | None = None) -> np.ndarray:
