@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from seacolour.model import load_model
 from seacolour.pipeline import correct_survey, fit_survey
 from seacolour.ranges import compute_ranges
-from seacolour.scheduler import SCHEDULERS, Scheduler, chunks, job_chunks
+from seacolour.scheduler import SCHEDULERS, Scheduler, _StreamingTree, _tree, chunks, job_chunks
 from seacolour.texture import texture_model
 
 
@@ -50,6 +50,58 @@ def test_map_and_reduce_keep_job_order(spec):
                          progress=lambda d, t: seen.append((d, t))) == [f"x{j}" for j in jobs]
     assert seen[-1] == (22, 22) and len(seen) == 11
     assert scheduler.reduce(_word, jobs, _concat, shared=("",)) == "012345678910"
+
+
+def _bracket(a, b):  # neither associative nor commutative: shows the tree's shape
+    return f"({a} {b})"
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 80), st.integers(2, 9))
+def test_streaming_tree_merges_exactly_like_the_tree(n, split_every):
+    leaves = [str(k) for k in range(n)]
+    tree = _StreamingTree(_bracket, split_every)
+    for leaf in leaves:
+        tree.push(leaf)
+    assert tree.result() == _tree(leaves, _bracket, split_every)
+    fold = _StreamingTree(_bracket, n + 1)
+    for leaf in leaves:
+        fold.push(leaf)
+    assert fold.result() == _tree(leaves, _bracket, n + 1)
+    assert _tree(["a", "b", "c", "d", "e"], _bracket, 2) == "(((a b) (c d)) e)"
+
+
+class _Counted:
+    """Leaves and merges that count the partial results alive at once."""
+
+    def __init__(self) -> None:
+        self.lock, self.alive, self.most = threading.Lock(), 0, 0
+
+    def leaf(self, job):
+        with self.lock:
+            self.alive += 1
+            self.most = max(self.most, self.alive)
+        time.sleep(0.002 * (job % 3))  # finish out of order
+        return [job]
+
+    def merge(self, a, b):
+        with self.lock:
+            self.alive -= 1
+        return a + b
+
+
+@pytest.mark.parametrize("spec", ["synchronous", "local", "threads"])
+def test_a_local_reduction_holds_few_partials_whatever_the_number_of_jobs(spec):
+    for split_every in (None, 4):
+        counted = _Counted()
+        result = Scheduler.of(spec, 2).reduce(counted.leaf, range(60), counted.merge,
+                                              split_every=split_every)
+        assert result == list(range(60))
+        # The running total, the jobs on the two threads and one finished, waiting to be
+        # merged (a tree of groups of 4 adds one partial per level).
+        bound = {None: 4, 4: 6}[split_every] if spec != "synchronous" else \
+            {None: 2, 4: 4}[split_every]
+        assert counted.most <= bound, (spec, split_every, counted.most)
 
 
 @settings(max_examples=30, deadline=None)

@@ -20,13 +20,17 @@ order. The serial path (``synchronous``) is therefore bit for bit the same as a 
 Schedulers (``spec``):
 
 ``local`` (default)
-    Dask's threaded scheduler with :func:`default_workers` threads: the decoders and the
-    numba kernels release the GIL, so threads overlap reading one image with computing on
-    another without copying anything.
+    :func:`default_workers` threads: the decoders and the numba kernels release the GIL, so
+    threads overlap reading one image with computing on another without copying anything.
+    Maps run on Dask's threaded scheduler; reductions on a thread pool that keeps at most
+    ``workers + 1`` jobs ahead of the merges, which run in order in the calling thread
+    (Dask's threaded scheduler starts every ready leaf, and large partials piled up).
 ``synchronous``
-    Everything in the calling thread (debugging, profiling, the serial reference).
+    Everything in the calling thread (debugging, profiling, the serial reference); a
+    reduction merges each partial as it comes.
 ``threads`` / ``processes``
-    Dask's local threaded or multiprocessing scheduler with ``workers`` workers.
+    As ``local`` with ``workers`` threads, or Dask's multiprocessing scheduler with
+    ``workers`` processes.
 ``tcp://HOST:PORT``
     An existing ``distributed`` scheduler. Tasks that die with a worker are recomputed
     elsewhere by Dask; partial statistics stay on the workers until merged.
@@ -164,8 +168,8 @@ class Scheduler:
         if split_every is not None and (isinstance(split_every, bool)
                                         or not isinstance(split_every, int) or split_every < 2):
             raise ValueError(f"split_every must be an integer >= 2 or None, got {split_every!r}")
-        fold = functools.partial(_tree, split_every=split_every or len(jobs) + 1)
-        return self._run(func, jobs, shared, (combine, fold), weights, progress)
+        return self._run(func, jobs, shared, (combine, split_every or len(jobs) + 1), weights,
+                         progress)
 
     # ----------------------------------------------------------------------------------
     def _run(self, func, jobs, shared, combine, weights, progress):
@@ -177,6 +181,9 @@ class Scheduler:
             return []
         if self.spec == "synchronous":
             return _serial(func, jobs, shared, combine, weights, progress)
+        if combine is not None and self.spec in ("local", "threads"):
+            return _reduce_in_threads(self.workers, func, jobs, shared, combine, weights,
+                                      progress)
         if self.distributed:
             with self:
                 return _on_cluster(self._client, func, jobs, shared, combine, weights,
@@ -211,16 +218,92 @@ class _Tally:
             self.progress(self.done, self.total)
 
 
+class _StreamingTree:
+    """:func:`_tree`'s merges, done as the leaves arrive in order.
+
+    Each level holds its current group (the fold of its first members so far); a group that
+    reaches ``split_every`` members moves up as one node. The groups, and the order of the
+    merges inside them, are those of ``_tree`` on all the leaves, so the result is the same
+    bit for bit, while only one partial per level is alive (one in all for the left fold).
+    """
+
+    def __init__(self, merge: Callable, split_every: int) -> None:
+        self.merge, self.split_every = merge, split_every
+        self.levels: list[tuple[Any, int] | None] = []
+
+    def push(self, node: Any, level: int = 0) -> None:
+        if level == len(self.levels):
+            self.levels.append(None)
+        group = self.levels[level]
+        if group is None:
+            self.levels[level] = (node, 1)
+            return
+        merged, size = self.merge(group[0], node), group[1] + 1
+        if size == self.split_every:
+            self.levels[level] = None
+            self.push(merged, level + 1)
+        else:
+            self.levels[level] = (merged, size)
+
+    def result(self) -> Any:
+        level = 0
+        while True:
+            group = self.levels[level]
+            if not any(g is not None for g in self.levels[level + 1:]):
+                return group[0]  # the last node standing
+            if group is not None:  # the level's last, short group moves up
+                self.levels[level] = None
+                self.push(group[0], level + 1)
+            level += 1
+
+
 def _serial(func, jobs, shared, combine, weights, progress):
     tally = _Tally(weights, progress)
-    results = []
-    for i, job in enumerate(jobs):
-        results.append(func(job, *shared))
-        tally(i)
     if combine is None:
+        results = []
+        for i, job in enumerate(jobs):
+            results.append(func(job, *shared))
+            tally(i)
         return results
-    merge, tree = combine
-    return tree(results, merge)
+    tree = _StreamingTree(*combine)
+    for i, job in enumerate(jobs):
+        tree.push(func(job, *shared))
+        tally(i)
+    return tree.result()
+
+
+def _reduce_in_threads(workers, func, jobs, shared, combine, weights, progress):
+    """A reduction on a thread pool: at most ``workers + 1`` jobs ahead of the merges.
+
+    Dask's threaded scheduler runs every ready leaf as soon as a thread is free, so the
+    partials of a reduction pile up (measured: nine 185 MB texture reservoirs alive at once
+    on two threads); here the merges run in the calling thread, in job order, as soon as
+    each leaf and its predecessors are done, and no new job starts while ``workers + 1``
+    finished or running ones wait to be merged.
+    """
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    tally = _Tally(weights, progress)
+    tree = _StreamingTree(*combine)
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="seacolour")
+    waiting: deque = deque()
+
+    def merge_oldest() -> None:
+        index, future = waiting.popleft()
+        tree.push(future.result())
+        tally(index)
+
+    try:
+        for i, job in enumerate(jobs):
+            waiting.append((i, pool.submit(func, job, *shared)))
+            if len(waiting) > workers:
+                merge_oldest()
+        while waiting:
+            merge_oldest()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    return tree.result()
 
 
 def _on_local(spec, workers, func, jobs, shared, combine, weights, progress):
@@ -241,11 +324,11 @@ def _on_local(spec, workers, func, jobs, shared, combine, weights, progress):
     if combine is None:
         targets = leaves
     else:
-        merge, tree = combine
+        merge, split_every = combine
         merge = dask.delayed(merge, pure=False)
         counter = itertools.count()
-        targets = [tree(leaves, lambda a, b: merge(
-            a, b, dask_key_name=f"{token}-merge-{next(counter)}"))]
+        targets = [_tree(leaves, lambda a, b: merge(
+            a, b, dask_key_name=f"{token}-merge-{next(counter)}"), split_every)]
     scheduler = "threads" if spec == "local" else spec
     with Report():
         results = dask.compute(*targets, scheduler=scheduler, num_workers=workers,
@@ -291,7 +374,7 @@ def _on_cluster(client, func, jobs, shared, combine, weights, progress):
             tally(index)
 
     client.subscribe_topic(topic, on_event)
-    merge, tree = combine
+    merge, split_every = combine
     counter = itertools.count()
 
     # The scheduler runs tasks in submission order where it can, so submit in post-order
@@ -309,7 +392,7 @@ def _on_cluster(client, func, jobs, shared, combine, weights, progress):
         return submit
 
     try:
-        return tree([leaf(i) for i in range(len(jobs))], merged)().result()
+        return _tree([leaf(i) for i in range(len(jobs))], merged, split_every)().result()
     finally:
         client.unsubscribe_topic(topic)
 

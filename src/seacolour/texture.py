@@ -386,15 +386,21 @@ class _Reservoir:
     @staticmethod
     def merge(a: _Reservoir, b: _Reservoir) -> _Reservoir:
         """The reservoir of both view sets: per point the ``k`` best of the ``2k`` samples."""
-        k = a.weight.shape[1]
-        weight = np.concatenate([a.weight, b.weight], axis=1)
-        colour = np.concatenate([a.colour, b.colour], axis=1)
-        # Stable on the negated weights: equal weights keep a's sample first, as the
-        # streaming add (strictly better replaces) would.
-        best = np.argsort(-weight, axis=1, kind="stable")[:, :k]
+        n, k = a.weight.shape
         out = _Reservoir(0, k)
-        out.weight = np.take_along_axis(weight, best, axis=1)
-        out.colour = np.take_along_axis(colour, best[:, :, None], axis=1)
+        out.weight = np.empty_like(a.weight)
+        out.colour = np.empty_like(a.colour)
+        # In chunks of points: the 2k-wide temporaries of all points at once would take
+        # several times the reservoirs' own memory.
+        for start in range(0, n, _CHUNK):
+            rows = slice(start, start + _CHUNK)
+            weight = np.concatenate([a.weight[rows], b.weight[rows]], axis=1)
+            colour = np.concatenate([a.colour[rows], b.colour[rows]], axis=1)
+            # Stable on the negated weights: equal weights keep a's sample first, as the
+            # streaming add (strictly better replaces) would.
+            best = np.argsort(-weight, axis=1, kind="stable")[:, :k]
+            out.weight[rows] = np.take_along_axis(weight, best, axis=1)
+            out.colour[rows] = np.take_along_axis(colour, best[:, :, None], axis=1)
         out.views = a.views + b.views
         out.used = a.used + b.used
         return out
@@ -488,8 +494,8 @@ def point_colours(points: np.ndarray, normals: np.ndarray | None, views: Sequenc
         ``progress(done, len(views))`` as chunks of views finish.
     scheduler : Scheduler or str, optional
         Where the chunks of views run (:mod:`seacolour.scheduler`; default ``local``). Each
-        chunk keeps its own reservoir of the best samples per point, merged by a fixed
-        tree, so the colours are bit for bit the same on every scheduler.
+        chunk keeps its own reservoir of the best samples per point, merged in chunk order
+        (a left fold), so the colours are bit for bit the same on every scheduler.
 
     Returns
     -------
@@ -511,10 +517,12 @@ def point_colours(points: np.ndarray, normals: np.ndarray | None, views: Sequenc
         return SurfaceColours(np.zeros((len(points), 3), np.float32),
                               np.zeros(len(points), np.int32), 0)
     jobs = [views[r.start:r.stop] for r in job_chunks(len(views), least=16)]
+    # A left fold, as for the statistics: about one reservoir per worker alive at a time
+    # (a 4-way tree held up to five, 84 bytes per point each).
     reservoir = Scheduler.of(scheduler).reduce(
         _colour_job, jobs, _Reservoir.merge,
         shared=(points, normals, image_loader, culler, max_views, tolerance),
-        weights=[len(job) for job in jobs], progress=progress)
+        weights=[len(job) for job in jobs], progress=progress, split_every=None)
     return SurfaceColours(reservoir.reduce(), reservoir.views, reservoir.used)
 
 
