@@ -141,6 +141,8 @@ def test_region_variance_is_the_variance_and_its_share_of_the_texture():
                                                          np.full(16, 0.5)))[1]).all()
     with pytest.raises(ValueError, match="stats has 3 points but the grid 16 vertices"):
         region_variance(grid, PointStats.zeros(3))
+    with pytest.raises(ValueError, match="min_views must be an integer >= 2, got 1"):
+        region_variance(grid, stats, min_views=1)
 
 
 def test_compare_regions_counts_the_regions_where_a_set_is_lower():

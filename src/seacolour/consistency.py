@@ -216,6 +216,12 @@ class VertexMap:
         return out.reshape(self.shape)
 
 
+def _check_min_views(min_views: object) -> None:
+    if isinstance(min_views, bool) or not isinstance(min_views, (int, np.integer)) \
+            or min_views < 2:
+        raise ValueError(f"min_views must be an integer >= 2, got {min_views!r}")
+
+
 def _fraction_lower(a: np.ndarray, b: np.ndarray) -> float:
     """Fraction of the entries finite in both where ``a < b`` (NaN when there are none)."""
     both = np.isfinite(a) & np.isfinite(b)
@@ -253,6 +259,7 @@ def region_variance(grid: VertexMap, stats: PointStats, min_views: int = DEFAULT
     if len(stats) != len(grid.cell):
         raise ValueError(f"stats has {len(stats)} points but the grid {len(grid.cell)} "
                          "vertices")
+    _check_min_views(min_views)
     counted = stats.count >= min_views
     per_vertex = stats.variance(ddof=1)
     variance = grid.mean(per_vertex.mean(axis=1), counted)
@@ -623,9 +630,7 @@ def consistency_survey(survey: str | os.PathLike,
     from seacolour.sfm.mesh import read_mesh
 
     sets = _check_sets(image_sets)
-    if isinstance(min_views, bool) or not isinstance(min_views, (int, np.integer)) \
-            or min_views < 2:
-        raise ValueError(f"min_views must be an integer >= 2, got {min_views!r}")
+    _check_min_views(min_views)
     if isinstance(map_cells, bool) or not isinstance(map_cells, (int, np.integer)) \
             or not 4 <= map_cells <= 4096:
         raise ValueError(f"map_cells must be an integer from 4 to 4096, got {map_cells!r}")

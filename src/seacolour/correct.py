@@ -260,26 +260,30 @@ def _correct_greyworld(image, gain, offset, out):
 @njit(cache=True, nogil=True)
 def _correct_pixelwise(image, ranges, use_range, a_star, b, c, sigma_r, reason,
                        p_mean, p_std, d_lo, d_hi, mu_y, sigma_y, floor, out):
+    # float32 arithmetic (the maps are float32): twice as fast as float64, exp above all,
+    # and its rounding (1e-7 relative) is far below a 16-bit output's step (1.5e-5).
     height, width, _ = image.shape
+    lo, hi = np.float32(d_lo), np.float32(d_hi)
+    mean, spread, least = np.float32(mu_y), np.float32(sigma_y), np.float32(floor)
     for v in range(height):
         for u in range(width):
-            d = np.float64(ranges[v, u]) if use_range else np.nan
+            d = np.float32(ranges[v, u]) if use_range else np.float32(np.nan)
             known = math.isfinite(d)
             if known:
                 # Hold the model at the ranges it was fitted on; extrapolating the
                 # exponential far beyond them sends sigma_x to 0 and the gain to infinity.
-                d = min(max(d, d_lo), d_hi)
+                d = min(max(d, lo), hi)
             for ch in range(3):
                 if known and reason[v, u, ch] == 0:
-                    g = np.float64(a_star[v, u, ch]) * math.exp(-np.float64(b[v, u, ch]) * d)
-                    mu = g + np.float64(c[v, u, ch])
-                    sd = g * np.float64(sigma_r[v, u, ch])
+                    g = a_star[v, u, ch] * math.exp(-b[v, u, ch] * d)
+                    mu = g + c[v, u, ch]
+                    sd = g * sigma_r[v, u, ch]
                 else:
-                    mu = np.float64(p_mean[v, u, ch])
-                    sd = np.float64(p_std[v, u, ch])
-                if not (sd > floor):
-                    sd = floor
-                y = mu_y + sigma_y * (np.float64(image[v, u, ch]) - mu) / sd
+                    mu = p_mean[v, u, ch]
+                    sd = p_std[v, u, ch]
+                if not (sd > least):
+                    sd = least
+                y = mean + spread * (np.float32(image[v, u, ch]) - mu) / sd
                 out[v, u, ch] = _finish(y)
 
 

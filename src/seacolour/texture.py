@@ -32,9 +32,10 @@ Per surface point (a mesh vertex, or a texel of a texture atlas):
   the image order; the bounded reservoir is exact for the views it keeps, deterministic and
   needs a single pass. Memory: about ``10 * max_views + 80`` bytes per point (uint16
   colours and float32 weights of the reservoir, positions, normals, the culling index); the
-  reduction runs in chunks. Measured on a 1000 x 1000 heightfield (1M vertices, 2M faces)
-  with 49 images of 160x120: PLY 5.5 s and 0.87 GiB peak RSS (0.5 GiB of it reading the
-  mesh with trimesh), OBJ atlas 21 s and 1.4 GiB.
+  reduction runs in chunks, and the chunks of views merge in order as they finish, so about
+  one reservoir per thread is alive. Measured by ``benchmarks/bench_texture.py`` (200 images
+  of 340x256): 4.2M faces (2.1M vertices) in 27 s and 1.67 GB peak RSS as PLY, 71 s and
+  3.26 GB as an OBJ atlas of 2.4M texels.
 
 Points seen by no image get colour 0 and are counted (:attr:`SurfaceColours.unseen`).
 
