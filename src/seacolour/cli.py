@@ -640,7 +640,12 @@ def consistency(
     bayer: Bayer = None,
     srgb: Srgb = False,
 ) -> None:
-    """Per-vertex variance across overlapping views (paper Sec. IV), side by side per set."""
+    """Per-vertex variance across overlapping views (paper Sec. IV), side by side per set.
+
+    Also compares the sets region by region, from one map cell to half the
+    survey, by the variance and by the relative variance (its share of the
+    region's texture variance): the fraction of regions where each is lower.
+    """
     from seacolour.consistency import consistency_survey
 
     sets: dict[str, Path] = {}
