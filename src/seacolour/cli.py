@@ -340,7 +340,8 @@ def ranges(
                                                "points (interpolate the SfM points).")] = None,
     build_mesh: Annotated[str | None, typer.Option(
         "--build-mesh", help="First mesh the SfM points (heightfield or poisson) into "
-                             "SURVEY/mesh.ply, then ray-cast it.")] = None,
+                             "SURVEY/mesh.ply, then ray-cast it; auto: a heightfield for a "
+                             "downward survey, else --method points.")] = None,
     engine: Annotated[str, typer.Option(help="raster (z-buffer, default) or embree.")
                       ] = "raster",
     scale: Annotated[float | None, typer.Option(help="Metres per model unit; declares the "
@@ -352,6 +353,20 @@ def ranges(
     """Range maps (Euclidean, per pixel of the images as stored) from an SfM model."""
     from seacolour.ranges import compute_ranges
 
+    if build_mesh == "auto":
+        from seacolour.sfm.meshing import model_geometry
+
+        if metashape is not None:
+            raise ValueError("--build-mesh auto needs a COLMAP model with points, not "
+                             "--metashape")
+        geometry = model_geometry(sfm if sfm is not None else survey / "sfm")
+        log.info("%s", geometry.message)
+        build_mesh = "heightfield" if geometry.method == "heightfield" else None
+        if build_mesh is None:
+            if method == "mesh":
+                raise ValueError(f"--build-mesh auto chose no mesh ({geometry.message}); "
+                                 "drop --method mesh or pass --build-mesh heightfield")
+            method = "points"
     if build_mesh is not None:
         from seacolour.sfm.meshing import build_mesh as mesh_points
 
@@ -371,8 +386,9 @@ def ranges(
 @handle_errors
 def sfm_command(
     survey: Annotated[Path, typer.Argument(help="Survey folder.")],
-    matcher: Annotated[str, typer.Option(help="sequential (with loop closure), exhaustive "
-                                         "(small sets) or spatial.")] = "sequential",
+    matcher: Annotated[str, typer.Option(help="auto (exhaustive up to 200 images, else "
+                                         "sequential), sequential (with loop closure), "
+                                         "exhaustive or spatial.")] = "auto",
     camera_model: Annotated[str, typer.Option("--camera-model", help="COLMAP camera model.")
                             ] = "SIMPLE_RADIAL",
     intrinsics: Annotated[str | None, typer.Option(
@@ -392,8 +408,12 @@ def sfm_command(
                                                     "loop detection.")] = None,
     max_features: Annotated[int, typer.Option(min=100, help="SIFT features per image.")
                             ] = 4096,
-    mesh: Annotated[str, typer.Option(help="Mesh the sparse points: heightfield, poisson or "
-                                      "none.")] = "heightfield",
+    retry: Annotated[bool, typer.Option(help="Match unregistered images with all others and "
+                                        "continue the mapping.")] = True,
+    mesh: Annotated[str, typer.Option(help="Mesh the sparse points: auto (a heightfield for a "
+                                      "downward survey, none for an oblique one: range maps "
+                                      "from the points), heightfield, poisson or none.")
+                    ] = "auto",
     make_ranges: Annotated[bool, typer.Option("--ranges/--no-ranges",
                                               help="Then compute the range maps.")] = True,
     scheduler: SchedulerOpt = "local",
@@ -427,18 +447,20 @@ def sfm_command(
                          intrinsics=known, refine_intrinsics=refine_intrinsics,
                          scale_from=scale_from, overlap=overlap, loop_closure=loop_closure,
                          vocab_tree=vocab_tree, max_features=max_features,
-                         mesh=None if mesh == "none" else mesh,
+                         mesh=None if mesh == "none" else mesh, retry=retry,
                          options=image_options(bit_depth, bayer, srgb),
                          overwrite=overwrite, progress=progress)
-    typer.echo(f"{len(result.registered)} images registered, {result.n_points} points, "
+    total = len(result.registered) + len(result.unregistered)
+    typer.echo(f"{len(result.registered)} of {total} images registered ({result.matcher} "
+               f"matching), {result.n_points} points, "
                f"{'metres' if result.units_metric else 'model units'}: {result.model}")
-    if result.unregistered:
-        log.warning("%d images did not register: %s", len(result.unregistered),
-                    ", ".join(result.unregistered[:10])
-                    + (" ..." if len(result.unregistered) > 10 else ""))
+    if result.unregistered:  # the reasons are in the library's warning and sfm/seacolour.json
+        typer.echo(f"not registered: {', '.join(result.unregistered)}")
     if make_ranges:
         with progress_bar("ranges") as bar:
-            ranged = compute_ranges(survey, scheduler=scheduler, workers=workers,
+            oblique = result.geometry is not None and result.geometry.method == "points"
+            ranged = compute_ranges(survey, method="points" if oblique else None,
+                                    scheduler=scheduler, workers=workers,
                                     overwrite=overwrite, progress=bar)
         _report_ranges(ranged)
 

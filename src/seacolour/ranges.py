@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import math
 import os
 import threading
@@ -78,6 +79,10 @@ from seacolour.survey.io import (
 
 RANGE_METHODS = ("mesh", "points")
 RANGES_JSON = "ranges.json"
+#: Range maps whose median relative residual at the SfM points they observe exceeds this are
+#: listed in a warning and in the summary (``suspect``); see :func:`point_residual`.
+RESIDUAL_WARN = 0.10
+log = logging.getLogger(__name__)
 RANGES_JOURNAL = "ranges-job.json"
 
 
@@ -710,6 +715,9 @@ class RangesResult:
         ``"raster"`` or ``"embree"`` (``method="mesh"``).
     fallbacks : int
         Views the rasteriser handed to Embree.
+    residuals : dict of str to float
+        Per stem, :func:`point_residual` of its range map (COLMAP models with tracks; NaN
+        with too few points in the map).
     """
 
     written: list[Path]
@@ -727,6 +735,12 @@ class RangesResult:
     notes: list[str] = field(default_factory=list)
     engine: str | None = None
     fallbacks: int = 0
+    residuals: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def suspect(self) -> list[str]:
+        """Stems whose range map disagrees with its SfM points (residual > RESIDUAL_WARN)."""
+        return sorted(s for s, r in self.residuals.items() if r > RESIDUAL_WARN)
 
     @property
     def units(self) -> str:
@@ -912,6 +926,14 @@ def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | N
     frame_name, extra_scale, meshes, fraction = "model", 1.0, None, None
     views_by_stem = {stem: view for stem, (view, _) in matched.items()}
     points = None
+    checked = None  # the SfM points with tracks, to check the range maps against
+    if method == "mesh" and metashape is None:
+        from seacolour.sfm.model import read_points
+
+        try:
+            checked = read_points(model_path)
+        except SurveyError:
+            checked = None
     if method == "mesh":
         from seacolour.sfm.mesh import read_mesh
 
@@ -938,7 +960,7 @@ def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | N
     else:
         from seacolour.sfm.model import read_points
 
-        points = read_points(model_path)
+        points = checked = read_points(model_path)
         if len(points) == 0:
             raise SurveyError(f"{model_path}: model has no 3D points; method 'points' needs "
                               "them (or give a mesh)")
@@ -976,7 +998,11 @@ def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | N
                 xyz = points.xyz[idx] if idx is not None else np.zeros((0, 3))
             else:
                 xyz = _points_in_view(view, points.xyz)
-        jobs.append((stem, view, xyz, targets[stem], existing[stem]))
+        seen = None
+        if checked is not None and checked.observed:
+            idx = checked.observed.get(matched[stem][0].name)
+            seen = checked.xyz[idx] if idx is not None else np.zeros((0, 3))
+        jobs.append((stem, view, xyz, targets[stem], existing[stem], seen))
     done = len(stems) - len(todo)
 
     def report(n: int, total: int) -> None:
@@ -985,8 +1011,9 @@ def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | N
 
     results = scheduler.map(_range_job, jobs, shared=(source, factor),
                                                    progress=report)
-    coverage = {stem: cov for stem, cov, _ in results}
-    fell_back = sum(fb for _, _, fb in results)
+    coverage = {stem: cov for stem, cov, _, _ in results}
+    fell_back = sum(fb for _, _, fb, _ in results)
+    residuals = {stem: res for stem, _, _, res in results if res is not None}
     for stem in stems:
         if stem not in coverage:  # kept from an interrupted run of this same job
             kept = read_range(targets[stem])
@@ -1001,7 +1028,11 @@ def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | N
         mesh=mesh_path if method == "mesh" else None, frame=frame_name,
         hit_fraction=fraction, notes=notes,
         engine=None if meshes is None else engine,
-        fallbacks=0 if meshes is None else fell_back)
+        fallbacks=0 if meshes is None else fell_back, residuals=residuals)
+    if result.suspect:
+        log.warning("%d range maps disagree with the SfM points they see (median relative "
+                    "residual > %.0f%%): %s", len(result.suspect), 100 * RESIDUAL_WARN,
+                    ", ".join(f"{s} ({100 * residuals[s]:.0f}%)" for s in result.suspect))
     _write_summary(survey.work_dir / RANGES_JSON, result)
     return result
 
@@ -1043,9 +1074,9 @@ def _pixel_rays(camera: Camera) -> np.ndarray:
 
 
 def _range_job(job: tuple, source: _MeshSource | None, factor: float
-               ) -> tuple[str, float, bool]:
-    """Make and write one range map: ``(stem, coverage, fell back to Embree)``."""
-    stem, view, xyz, target, existing = job
+               ) -> tuple[str, float, bool, float | None]:
+    """Make and write one range map: ``(stem, coverage, fell back to Embree, residual)``."""
+    stem, view, xyz, target, existing, seen = job
     fell_back = False
     if source is not None:
         ranges, fell_back = _mesh_for(source).range_map_by(view)
@@ -1057,7 +1088,41 @@ def _range_job(job: tuple, source: _MeshSource | None, factor: float
     for old in existing:
         if old != target:
             old.unlink(missing_ok=True)
-    return stem, float(np.isfinite(ranges).mean()), fell_back
+    residual = None if seen is None else point_residual(view, ranges, seen, factor)
+    return stem, float(np.isfinite(ranges).mean()), fell_back, residual
+
+
+def point_residual(view: View, ranges: np.ndarray, points: np.ndarray, scale: float = 1.0,
+                   min_points: int = 5) -> float:
+    """Median relative difference of a range map from the SfM points its view observes.
+
+    Each point is projected into the view; the range map's pixel there is compared with the
+    camera-to-point distance: ``|range - distance| / distance``. NaN when fewer than
+    ``min_points`` points land on known pixels.
+
+    Parameters
+    ----------
+    view : View
+    ranges : numpy.ndarray
+        ``(H, W)`` the view's range map (NaN unknown).
+    points : numpy.ndarray
+        ``(P, 3)`` the points, in the model's frame and units.
+    scale : float
+        Units of ``ranges`` per model unit.
+    min_points : int
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    uv, distance = view.project(points)
+    h, w = ranges.shape
+    with np.errstate(invalid="ignore"):
+        ok = ((uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+              & (distance > 0))
+    measured = ranges[uv[ok, 1].astype(np.int64), uv[ok, 0].astype(np.int64)] / scale
+    distance = distance[ok]
+    good = np.isfinite(measured)
+    if good.sum() < min_points:
+        return float("nan")
+    return float(np.median(np.abs(measured[good] - distance[good]) / distance[good]))
 
 
 def _model_digest(model: Path) -> str:
@@ -1087,6 +1152,9 @@ def _write_summary(path: Path, result: RangesResult) -> None:
         "empty": result.empty,
         "mean_coverage": (float(np.mean(list(result.coverage.values())))
                           if result.coverage else 0.0),
+        "point_residual": {s: (None if math.isnan(r) else round(r, 5))
+                           for s, r in sorted(result.residuals.items())},
+        "suspect": result.suspect,
     }
     write_bytes_atomic(path, (json.dumps(summary, indent=2) + "\n").encode())
 

@@ -6,16 +6,20 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from seacolour.ranges import RayCaster, compute_ranges
-from seacolour.sfm import read_mesh
+from seacolour.ranges import RayCaster, compute_ranges, point_residual
+from seacolour.sfm import read_mesh, read_model
 from seacolour.sfm.meshing import (
     build_mesh,
     estimate_normals,
     height_outliers,
+    heightfield_fit,
     heightfield_mesh,
+    model_geometry,
     poisson_mesh,
+    survey_geometry,
     up_direction,
 )
+from seacolour.sfm.model import read_points
 from seacolour.survey import SurveyError, read_range
 
 
@@ -125,3 +129,121 @@ def test_build_mesh_errors(sim_survey, tmp_path):
         build_mesh(sim_survey.survey, method="marching")
     with pytest.raises(SurveyError, match="no COLMAP model"):
         build_mesh(tmp_path)
+
+
+# --- which geometry fits the survey ------------------------------------------------------
+
+
+def _slope(rng, n=2000, degrees=25.0):
+    """Points on a plane rising ``degrees`` along +y (a reef slope), 2 cm noise."""
+    xy = rng.uniform(-3, 3, size=(n, 2))
+    return np.column_stack([xy, np.tan(np.radians(degrees)) * xy[:, 1]
+                            + 0.02 * rng.normal(size=n)])
+
+
+def test_survey_geometry_of_the_simulator_is_downward(sim_survey):
+    geometry = model_geometry(sim_survey.survey / "sfm")
+    assert geometry.method == "heightfield"
+    assert geometry.view_angle < 10 and geometry.fit > 0.95
+    assert geometry.down[2] < -0.99  # the simulator's world z is up
+    assert geometry.n_views == 24
+    assert geometry.message.startswith("downward survey: median view angle")
+    assert geometry.to_dict()["method"] == "heightfield"
+
+
+def test_survey_geometry_of_cameras_looking_at_a_slope_from_the_side():
+    rng = np.random.default_rng(4)
+    points = _slope(rng)
+    centres = np.column_stack([np.linspace(-2, 2, 10), np.full(10, -6.0), np.zeros(10)])
+    side = survey_geometry(points, centres, np.tile([0.0, 1, 0], (10, 1)))
+    assert side.method == "points"
+    assert side.view_angle == pytest.approx(65, abs=1)  # 90 - 25
+    assert np.dot(side.down, [0, np.sin(np.radians(25)), -np.cos(np.radians(25))]
+                  ) == pytest.approx(1, abs=1e-3)  # the slope's normal, away from the cameras
+    assert "oblique survey: median view angle 65 deg" in side.message
+    above = survey_geometry(points, centres + [0, 6, 6], np.tile([0.0, 0, -1], (10, 1)))
+    assert above.method == "heightfield" and above.view_angle == pytest.approx(25, abs=1)
+    steep = survey_geometry(points, centres + [0, 6, 6], np.tile([0.0, 0, -1], (10, 1)),
+                            max_view_angle=20)
+    assert steep.method == "points"
+
+
+def test_heightfield_fit_of_an_overhang():
+    rng = np.random.default_rng(5)
+    floor = np.column_stack([rng.uniform(0, 2, (1000, 2)), np.zeros(1000)])
+    shelf = np.column_stack([rng.uniform(1, 2, 500), rng.uniform(0, 2, 500), np.full(500, 0.5)])
+    up = np.array([0.0, 0, 1])
+    assert heightfield_fit(floor, up) == 1.0
+    assert heightfield_fit(np.vstack([floor, shelf]), up) < 0.7  # the shelf hides the floor
+    cameras = np.column_stack([rng.uniform(0, 2, (8, 2)), np.full(8, 3.0)])
+    geometry = survey_geometry(np.vstack([floor, shelf]), cameras, np.tile(-up, (8, 1)))
+    assert geometry.method == "points" and geometry.view_angle < 30  # downward, yet
+    assert geometry.message.startswith("rough surface: only 64% of the SfM points fit")
+
+
+# --- range maps checked against the SfM points they see ----------------------------------
+
+
+def test_point_residual_of_a_true_and_a_scaled_range_map(sim_survey):
+    views = read_model(sim_survey.survey / "sfm")
+    sparse = read_points(sim_survey.survey / "sfm")
+    view = views[5]
+    seen = sparse.xyz[sparse.observed[view.name]]
+    truth = read_range(sim_survey.truth / "ranges" / f"{view.stem}.tif")
+    assert point_residual(view, truth, seen) < 0.01
+    assert point_residual(view, 1.2 * truth, seen) == pytest.approx(0.2, abs=0.01)
+    assert point_residual(view, 2.0 * truth, seen, scale=2.0) < 0.01  # metres per unit
+    assert np.isnan(point_residual(view, np.full_like(truth, np.nan), seen))
+
+
+def test_a_range_map_that_disagrees_with_its_points_is_flagged(sim_survey, tmp_path,
+                                                               monkeypatch, caplog):
+    from seacolour.ranges import MeshRanges, read_ranges_summary
+
+    root = tmp_path / "survey"
+    shutil.copytree(sim_survey.survey, root, ignore=shutil.ignore_patterns("ranges"))
+    original = MeshRanges.range_map_by
+
+    def perturbed(self, view):
+        ranges, fell_back = original(self, view)
+        return (1.3 * ranges if view.name == "img_0007.png" else ranges), fell_back
+
+    monkeypatch.setattr(MeshRanges, "range_map_by", perturbed)
+    with caplog.at_level("WARNING", logger="seacolour.ranges"):
+        result = compute_ranges(root)
+    assert result.method == "mesh" and result.suspect == ["img_0007"]
+    summary = read_ranges_summary(root)
+    assert summary["suspect"] == ["img_0007"]
+    assert summary["point_residual"]["img_0007"] == pytest.approx(0.3, abs=0.01)
+    others = [r for s, r in summary["point_residual"].items() if s != "img_0007"]
+    assert len(others) == 23 and max(others) < 0.01  # the true mesh agrees with its points
+    assert "1 range maps disagree with the SfM points they see" in caplog.text
+    assert "img_0007 (30%)" in caplog.text
+
+
+# --- ranges --build-mesh auto ------------------------------------------------------------
+
+
+def test_ranges_build_mesh_auto_on_a_downward_and_an_oblique_survey(sim_survey, tmp_path,
+                                                                     monkeypatch):
+    from typer.testing import CliRunner
+
+    import seacolour.sfm.meshing as meshing
+    from seacolour.cli import app
+    from seacolour.ranges import read_ranges_summary
+
+    root = tmp_path / "survey"
+    shutil.copytree(sim_survey.survey, root, ignore=shutil.ignore_patterns("ranges", "mesh.ply"))
+    result = CliRunner().invoke(app, ["ranges", str(root), "--build-mesh", "auto"])
+    assert result.exit_code == 0, result.output
+    assert (root / "mesh.ply").is_file() and read_ranges_summary(root)["method"] == "mesh"
+    assert "downward survey: median view angle" in result.output
+    # an oblique survey gets range maps from its points and no mesh
+    oblique = meshing.SurveyGeometry("points", 60.0, 1.0, (0.0, 1.0, 0.0), 100, 24)
+    monkeypatch.setattr(meshing, "model_geometry", lambda sfm: oblique)
+    (root / "mesh.ply").unlink()
+    result = CliRunner().invoke(app, ["ranges", str(root), "--build-mesh", "auto",
+                                      "--overwrite"])
+    assert result.exit_code == 0, result.output
+    assert not (root / "mesh.ply").exists() and read_ranges_summary(root)["method"] == "points"
+    assert "oblique survey: median view angle 60 deg" in result.output

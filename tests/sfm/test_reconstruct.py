@@ -211,3 +211,120 @@ def test_sfm_end_to_end_with_navigation_scale(textured, tmp_path):
         metrics = evaluate.evaluate_survey(textured.survey, out, n_points=5000)
         index[name] = metrics["inconsistency_index"]["mean"]
     assert abs(index["sfm"] / index["truth"] - 1) < 0.2
+
+
+# --- registration that holds: auto matcher, retry of unregistered images ------------------
+
+
+def test_unregistered_reasons():
+    from seacolour.sfm.reconstruct import unregistered_reasons
+
+    names = ["a", "b", "c", "d", "e", "f", "g", "h"]
+    inliers = {}
+    for x, y, n in (("a", "b", 300), ("c", "a", 40), ("d", "b", 5), ("e", "g", 50),
+                    ("g", "h", 200)):
+        inliers[x, y] = inliers[y, x] = n
+    reasons = unregistered_reasons(names, ["a", "b"], inliers, [["g", "h"]])
+    assert reasons == {
+        "c": "pose not found (40 inlier matches with a registered image)",
+        "d": "too few inlier matches with registered images (5)",
+        "e": "verified matches only with unregistered images (at most 50 inliers)",
+        "f": "no verified matches",
+        "g": "in a separate sub-model of 2 images",
+        "h": "in a separate sub-model of 2 images"}
+
+
+def test_retry_pairs_cover_every_other_image_within_the_budget():
+    from seacolour.sfm.reconstruct import _retry_pairs
+
+    names = [f"i{k}" for k in range(10)]
+    pairs = _retry_pairs(["i3", "i7"], names, skip={("i2", "i3")})
+    assert len(pairs) == 9 + 9 - 1 - 1  # all pairs with i3 or i7, less one matched, one shared
+    assert ("i2", "i3") not in pairs and ("i3", "i7") in pairs
+    limited = _retry_pairs(["i3", "i7"], names, skip=set(), budget=6)
+    assert sum("i3" in p for p in limited) >= 3 and len(limited) <= 6
+    assert {"i0", "i9"} <= {n for p in limited if "i3" in p for n in p}  # spread out
+    assert _retry_pairs([], names, set()) == []
+
+
+@pytest.fixture(scope="module")
+def shuffled(tmp_path_factory):
+    """The textured simulator survey with its images renamed in a random order, so that
+    consecutive names rarely overlap; returns (images folder, true views by new name)."""
+    sim = simulate_survey(tmp_path_factory.mktemp("shuffled") / "sim", n_images=24,
+                          size=(340, 256), seed=0)
+    views = sorted(read_model(sim.survey / "sfm"), key=lambda v: v.name)
+    folder = tmp_path_factory.mktemp("shuffled") / "images"
+    folder.mkdir()
+    truth = {}
+    for k, i in enumerate(np.random.default_rng(1).permutation(len(views))):
+        shutil.copy(sim.survey / "images" / views[i].name, folder / f"s{k:03d}.png")
+        truth[f"s{k:03d}.png"] = views[i]
+    return folder, truth
+
+
+def _copy_survey(images, root):
+    shutil.copytree(images, root / "images")
+    return root
+
+
+def _centre_rms(result, truth) -> float:
+    """RMS distance (m) of the registered centres from the true ones after a similarity."""
+    views = {v.name: v for v in read_model(result.model)}
+    names = sorted(views)
+    src = np.stack([views[n].centre for n in names])
+    dst = np.stack([truth[n].centre for n in names])
+    s, r, t = similarity_transform(src, dst)
+    return float(np.sqrt(np.mean(np.sum((dst - (s * src @ r.T + t)) ** 2, axis=1))))
+
+
+def test_sequential_matching_loses_shuffled_images_and_the_retry_finds_them(shuffled, tmp_path):
+    import json
+
+    images, truth = shuffled
+    camera = next(iter(truth.values())).camera
+    common = dict(intrinsics=camera, first_octave=0, max_features=2048, overlap=2,
+                  matcher="sequential", mesh=None, min_registered=0.0)
+    lost = run_sfm(_copy_survey(images, tmp_path / "a"), retry=False, **common)
+    assert len(lost.registered) <= 0.75 * len(truth)  # the track breaks
+    assert sorted(lost.reasons) == lost.unregistered
+    assert all(r.startswith(("no verified", "verified matches only", "too few", "pose not",
+                             "in a separate")) for r in lost.reasons.values())
+    meta = json.loads((tmp_path / "a" / "sfm" / "seacolour.json").read_text())
+    assert [u["name"] for u in meta["unregistered"]] == lost.unregistered
+    assert meta["unregistered"][0]["reason"] == lost.reasons[lost.unregistered[0]]
+    assert meta["registered"] == len(lost.registered) and meta["images"] == len(truth)
+
+    found = run_sfm(_copy_survey(images, tmp_path / "b"), **common)  # retry: default
+    assert found.registered == sorted(truth) and found.unregistered == []
+    assert found.reasons == {} and found.n_models == 1
+    assert _centre_rms(found, truth) < 0.02  # the retried images are where they belong
+
+
+def test_auto_matcher_registers_shuffled_images_from_the_cli(shuffled, tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from seacolour.cli import app
+
+    images, truth = shuffled
+    root = _copy_survey(images, tmp_path / "s")
+    camera = next(iter(truth.values())).camera
+    result = CliRunner().invoke(app, ["sfm", str(root), "--camera-model", camera.model,
+                                      "--intrinsics", ",".join(map(repr, camera.params)),
+                                      "--max-features", "1024", "--overlap", "2",
+                                      "--no-ranges"])
+    assert result.exit_code == 0, result.output
+    assert "24 of 24 images registered (exhaustive matching)" in result.output
+    meta = json.loads((root / "sfm" / "seacolour.json").read_text())
+    assert meta["matcher"] == "exhaustive" and meta["unregistered"] == []
+    # a downward survey: heightfield mesh, decision recorded with its numbers
+    assert meta["geometry"]["method"] == "heightfield"
+    assert meta["geometry"]["view_angle_deg"] < 10
+    assert (root / "mesh.ply").is_file()
+    views = {v.name: v for v in read_model(root / "sfm")}
+    src = np.stack([views[n].centre for n in sorted(truth)])
+    dst = np.stack([truth[n].centre for n in sorted(truth)])
+    s, r, t = similarity_transform(src, dst)
+    assert np.sqrt(np.mean(np.sum((dst - (s * src @ r.T + t)) ** 2, axis=1))) < 0.02

@@ -14,10 +14,18 @@ Two methods, both trimmed to the area the points support:
     trimming inside COLMAP (its default trim removes everything on sparse points), instead
     faces farther than a few point spacings from any point are removed. Smoother, handles
     overhangs, slower.
+
+Neither suits every survey: a heightfield of an oblique or forward-looking survey (a reef
+slope seen from the side) has spikes where the surface folds over in the chosen "up"
+direction. :func:`survey_geometry` tells a downward survey (heightfield) from an oblique one,
+whose range maps are better interpolated from the SfM points each view observes
+(``seacolour ranges --method points``); ``seacolour sfm`` and ``ranges --build-mesh auto``
+use it.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import tempfile
 from dataclasses import dataclass
@@ -27,7 +35,13 @@ import numpy as np
 
 from seacolour.progress import Progress
 
+log = logging.getLogger(__name__)
+
 MESH_METHODS = ("heightfield", "poisson")
+#: :func:`survey_geometry`: a downward survey's median view angle from the surface normal.
+DOWNWARD_MAX_ANGLE = 30.0
+#: :func:`survey_geometry`: the fraction of points a heightfield must describe.
+HEIGHTFIELD_MIN_FIT = 0.9
 
 
 def up_direction(rotations: np.ndarray) -> np.ndarray:
@@ -220,6 +234,169 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, *, depth: int = 9,
     remap = np.full(len(vertices), -1, np.int64)
     remap[used] = np.arange(len(used))
     return vertices[used], remap[faces]
+
+
+def fit_plane(points: np.ndarray, iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Robust least-squares plane through ``(P, 3)`` points: ``(centroid, unit normal)``.
+
+    Principal components, refitted ``iterations`` times without the points farther from the
+    plane than 3 robust standard deviations (1.4826 MAD) of the distances.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    keep = np.ones(len(points), bool)
+    for _ in range(max(1, iterations)):
+        centroid = points[keep].mean(axis=0)
+        _, vecs = np.linalg.eigh(np.cov((points[keep] - centroid).T))
+        normal = vecs[:, 0]
+        dist = (points - centroid) @ normal
+        mad = 1.4826 * np.median(np.abs(dist - np.median(dist)))
+        new = np.abs(dist - np.median(dist)) <= 3 * mad if mad > 0 else keep
+        if new.sum() < 3 or (new == keep).all():
+            break
+        keep = new
+    return centroid, normal
+
+
+def heightfield_fit(points: np.ndarray, up: np.ndarray, *, k: int = 8,
+                    tolerance: float = 3.0) -> float:
+    """Fraction of points a heightfield over the plane normal to ``up`` describes.
+
+    A point fits when its height differs from the median height of its ``k`` nearest
+    neighbours in the plane by at most ``tolerance`` times their mean distance in the plane
+    (slopes up to about 70 degrees). Walls, overhangs and surfaces folded over in ``up``
+    put neighbours in the plane at very different heights.
+    """
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) <= k:
+        return 1.0
+    local = points @ _frame(up).T
+    dist, idx = cKDTree(local[:, :2]).query(local[:, :2], k=k + 1)
+    residual = np.abs(local[:, 2] - np.median(local[idx[:, 1:], 2], axis=1))
+    return float(np.mean(residual <= tolerance * dist[:, 1:].mean(axis=1)))
+
+
+@dataclass(frozen=True)
+class SurveyGeometry:
+    """Is the survey downward-looking (a heightfield fits) or oblique?
+
+    Attributes
+    ----------
+    method : str
+        ``"heightfield"`` (downward) or ``"points"`` (oblique: range maps from the SfM points
+        each view observes, no mesh).
+    view_angle : float
+        Median angle (degrees) between the cameras' optical axes and ``down``.
+    fit : float
+        :func:`heightfield_fit` of the points over the plane.
+    down : tuple of float
+        Normal of the plane fitted to the points, pointing away from the cameras.
+    n_points, n_views : int
+        Points and cameras used.
+    """
+
+    method: str
+    view_angle: float
+    fit: float
+    down: tuple[float, float, float]
+    n_points: int
+    n_views: int
+
+    @property
+    def message(self) -> str:
+        """One line: the decision and the numbers behind it."""
+        if self.method == "heightfield":
+            return (f"downward survey: median view angle {self.view_angle:.0f} deg from the "
+                    f"surface normal, {100 * self.fit:.0f}% of the SfM points fit a "
+                    "heightfield; heightfield mesh")
+        why = (f"median view angle {self.view_angle:.0f} deg from the surface normal"
+               if self.view_angle >= DOWNWARD_MAX_ANGLE else
+               f"only {100 * self.fit:.0f}% of the SfM points fit a heightfield")
+        kind = "oblique survey" if self.view_angle >= DOWNWARD_MAX_ANGLE else "rough surface"
+        return (f"{kind}: {why}; range maps from the SfM points per view instead of a "
+                "heightfield mesh")
+
+    def to_dict(self) -> dict:
+        """JSON-ready fields (the sfm summary's ``geometry``)."""
+        return {"method": self.method, "view_angle_deg": round(self.view_angle, 2),
+                "heightfield_fit": round(self.fit, 4),
+                "down": [round(float(v), 6) for v in self.down],
+                "n_points": self.n_points, "n_views": self.n_views,
+                "max_view_angle_deg": DOWNWARD_MAX_ANGLE,
+                "min_heightfield_fit": HEIGHTFIELD_MIN_FIT}
+
+
+def survey_geometry(points: np.ndarray, centres: np.ndarray, axes: np.ndarray, *,
+                    max_view_angle: float = DOWNWARD_MAX_ANGLE,
+                    min_fit: float = HEIGHTFIELD_MIN_FIT) -> SurveyGeometry:
+    """Decide between a heightfield mesh and per-view point ranges for a survey.
+
+    A plane is fitted to the points (:func:`fit_plane`); "down" is its normal oriented away
+    from the cameras. The survey is downward, and gets a heightfield, when the median angle
+    between the optical axes and down is under ``max_view_angle`` and at least ``min_fit``
+    of the points fit a heightfield over the plane (:func:`heightfield_fit`).
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        ``(P, 3)`` SfM points (P >= 3).
+    centres : numpy.ndarray
+        ``(N, 3)`` camera centres.
+    axes : numpy.ndarray
+        ``(N, 3)`` optical axes in world coordinates (third rows of cam_from_world).
+    max_view_angle : float
+        Degrees.
+    min_fit : float
+        In [0, 1].
+
+    Returns
+    -------
+    SurveyGeometry
+    """
+    points = np.asarray(points, dtype=np.float64)
+    points = points[np.isfinite(points).all(axis=1)]
+    if len(points) < 3:
+        raise ValueError(f"points: need at least 3 points to fit a surface, got {len(points)}")
+    centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
+    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    centroid, down = fit_plane(points)
+    if np.mean((centroid - centres) @ down) < 0:
+        down = -down
+    angles = np.degrees(np.arccos(np.clip(axes @ down, -1.0, 1.0)))
+    view_angle = float(np.median(angles))
+    fit = heightfield_fit(points, -down)
+    method = "heightfield" if view_angle < max_view_angle and fit >= min_fit else "points"
+    return SurveyGeometry(method, view_angle, fit, tuple(float(v) for v in down), len(points),
+                          len(centres))
+
+
+def model_geometry(sfm: str | os.PathLike, min_track: int = 2) -> SurveyGeometry:
+    """:func:`survey_geometry` of a COLMAP model: its cameras and the points seen by at least
+    ``min_track`` images (all points when the model has no tracks).
+
+    Raises
+    ------
+    SurveyError
+        Unreadable model, or fewer than 3 points.
+    """
+    from seacolour.sfm.model import read_model, read_points
+    from seacolour.survey.io import SurveyError
+
+    views = read_model(sfm)
+    sparse = read_points(sfm)
+    xyz = sparse.xyz
+    if sparse.observed:
+        track = np.zeros(len(xyz), np.int64)
+        for idx in sparse.observed.values():
+            track[idx] += 1
+        xyz = xyz[track >= min_track]
+    if len(xyz) < 3:
+        raise SurveyError(f"{sfm}: {len(xyz)} sparse points (seen by >= {min_track} images): "
+                          "too few to tell the survey's geometry")
+    return survey_geometry(xyz, np.stack([v.centre for v in views]),
+                           np.stack([v.rotation[2] for v in views]))
 
 
 @dataclass(frozen=True)

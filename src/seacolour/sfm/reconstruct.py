@@ -7,7 +7,14 @@ Stages (reported as ``progress(stage, done, total)``):
     on contrast-normalised grey copies (:func:`feature_image`; dark, colour-cast linear
     underwater images starve SIFT's absolute contrast threshold).
 ``matching``
-    ``sequential`` (default; surveys are image sequences): each image with the next
+    ``auto`` (default): ``exhaustive`` for up to :data:`AUTO_EXHAUSTIVE_MAX` images, else
+    ``sequential``. Exhaustive matching tries all N(N-1)/2 pairs; it cannot lose the track
+    when consecutive images do not overlap (a turn, a blurred frame, shuffled names), which
+    sequential matching does, but its cost is quadratic: 200 images make 19,900 pairs, about
+    6 times the ~3,400 of sequential matching with the default overlap. Measured on 2 CPU
+    cores at 4096 features (1920x696 frames), a pair costs about 60 ms: 20 minutes for 200
+    images, 45 for 300, against about 2 for the 70 images of a typical dive transect.
+    ``sequential`` (surveys are image sequences): each image with the next
     ``overlap`` images plus quadratic gaps. COLMAP's vocabulary-tree loop detection is used
     only if a vocabulary tree file is given (it would otherwise be downloaded); instead, after
     a first reconstruction, images are matched with their nearest neighbours *in space*
@@ -15,14 +22,23 @@ Stages (reported as ``progress(stage, done, total)``):
     ``exhaustive``: every pair (small sets). ``spatial``: nearest neighbours by the camera
     positions of a navigation file (needs ``scale_from=NavScale(...)``).
 ``mapping``
-    COLMAP's incremental mapper; the largest model is kept, the rest reported unregistered.
+    COLMAP's incremental mapper; the largest model is kept. Then, with ``retry``, images not
+    in it are matched with every other image (at most :data:`RETRY_MAX_PAIRS` new pairs,
+    spread evenly) and the mapper continues from the kept model, which also absorbs the
+    images of smaller sub-models it can reach (pycolmap has no model merging). Images still
+    left out are reported with a reason (:func:`unregistered_reasons`): no verified matches,
+    too few inlier matches, a pose not found, or a separate sub-model.
 ``scale``
     Optional metric scale: a known distance between camera centres (a stereo baseline) or a
     navigation file of camera positions in metres, fitted by a similarity transform (which
     also puts the model in the navigation frame).
 ``write``
-    ``SURVEY/sfm/`` (COLMAP text model and ``seacolour.json`` with the units), and with
-    ``mesh`` set, ``SURVEY/mesh.ply`` from the sparse points (:mod:`seacolour.sfm.meshing`).
+    ``SURVEY/sfm/`` (COLMAP text model and ``seacolour.json``: units, matcher, unregistered
+    images with reasons, geometry), and with ``mesh`` set, ``SURVEY/mesh.ply`` from the
+    sparse points (:mod:`seacolour.sfm.meshing`). ``mesh="auto"`` (the default) writes a
+    heightfield mesh only for a downward survey (:func:`seacolour.sfm.meshing.survey_geometry`);
+    for an oblique one no mesh is written and the range maps come from the SfM points per
+    view (``seacolour ranges --method points``).
 
 COLMAP is multi-threaded: registration and points can differ slightly between runs unless
 ``threads=1``.
@@ -42,12 +58,13 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
+import logging
 import math
 import os
 import re
 import shutil
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -56,8 +73,16 @@ from seacolour.progress import Progress
 from seacolour.sfm.model import Camera
 from seacolour.survey.io import ImageOptions, SurveyError, write_bytes_atomic
 
+log = logging.getLogger(__name__)
+
 StageProgress = Callable[[str, int, int], None]
-MATCHERS = ("sequential", "exhaustive", "spatial")
+MATCHERS = ("auto", "sequential", "exhaustive", "spatial")
+#: ``matcher="auto"`` matches exhaustively up to this many images (see the module docstring).
+AUTO_EXHAUSTIVE_MAX = 200
+#: New image pairs the retry of unregistered images may match (those of 200 images).
+RETRY_MAX_PAIRS = AUTO_EXHAUSTIVE_MAX * (AUTO_EXHAUSTIVE_MAX - 1) // 2
+# COLMAP's two-view configurations that carry verified inlier matches.
+_VERIFIED = (2, 3, 4, 5, 6, 8)  # calibrated, uncalibrated, planar, panoramic, both, multiple
 MODEL_FILES = tuple(f"{name}.{ext}" for name in ("cameras", "images", "points3D", "rigs",
                                                    "frames") for ext in ("txt", "bin"))
 SFM_JSON = "seacolour.json"
@@ -261,6 +286,12 @@ class SfmResult:
         Disconnected models COLMAP found (only the largest is kept).
     database : Path
         COLMAP's feature database, kept for inspection under ``SURVEY/seacolour/sfm``.
+    reasons : dict of str to str
+        Why each unregistered image is not in the model (:func:`unregistered_reasons`).
+    matcher : str
+        The matcher used (``"auto"`` resolved).
+    geometry : SurveyGeometry or None
+        The downward/oblique decision of ``mesh="auto"``.
     """
 
     model: Path
@@ -274,6 +305,9 @@ class SfmResult:
     alignment_rms: float | None
     n_models: int
     database: Path
+    reasons: dict[str, str] = field(default_factory=dict)
+    matcher: str = "sequential"
+    geometry: object | None = None
 
 
 def feature_image(image: np.ndarray, clahe_clip: float = 2.0) -> np.ndarray:
@@ -434,16 +468,106 @@ def _neighbour_pairs(names: list[str], positions: np.ndarray, k: int,
 
 
 def _matched_pairs(database: Path) -> set[tuple[str, str]]:
+    """Image pairs already matched (raw matches or a two-view geometry in the database)."""
     import pycolmap
 
     with contextlib.closing(pycolmap.Database.open(str(database))) as db:
         names = {im.image_id: im.name for im in db.read_all_images()}
-        pair_ids, _ = db.read_two_view_geometries()
+        pair_ids, _ = db.read_two_view_geometry_num_inliers()
+        matched, _ = db.read_all_matches()
     pairs = set()
-    for pair_id in pair_ids:
+    for pair_id in list(pair_ids) + list(matched):
         a, b = pycolmap.pair_id_to_image_pair(pair_id)
         pairs.add(tuple(sorted((names[a], names[b]))))
     return pairs
+
+
+def _inlier_counts(database: Path) -> dict[tuple[str, str], int]:
+    """Verified inlier matches per image pair (both orders) from COLMAP's database."""
+    import pycolmap
+
+    with contextlib.closing(pycolmap.Database.open(str(database))) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, geometries = db.read_two_view_geometries()
+    out: dict[tuple[str, str], int] = {}
+    for pair_id, geometry in zip(pair_ids, geometries, strict=True):
+        if int(geometry.config) not in _VERIFIED:
+            continue
+        a, b = pycolmap.pair_id_to_image_pair(pair_id)
+        out[names[a], names[b]] = out[names[b], names[a]] = len(geometry.inlier_matches)
+    return out
+
+
+def unregistered_reasons(names: Sequence[str], registered: Sequence[str],
+                         inliers: dict[tuple[str, str], int],
+                         submodels: Sequence[Sequence[str]] = (), min_matches: int = 15
+                         ) -> dict[str, str]:
+    """Why each image of ``names`` not in ``registered`` is not: one phrase per image.
+
+    Parameters
+    ----------
+    names : sequence of str
+        All survey images.
+    registered : sequence of str
+        The images of the kept model.
+    inliers : dict of (str, str) to int
+        Verified inlier matches per image pair, both orders (from COLMAP's database).
+    submodels : sequence of sequences of str
+        The images of the other models COLMAP built (not kept).
+    min_matches : int
+        Inlier matches a pair needs for COLMAP's mapper to use it (its ``min_num_matches``).
+
+    Returns
+    -------
+    dict of str to str
+        ``"in a separate sub-model of K images"``, ``"no verified matches"``, ``"verified
+        matches only with unregistered images (...)"``, ``"too few inlier matches with
+        registered images (N)"`` (N: the most with one registered image) or ``"pose not
+        found (N inlier matches with a registered image)"``.
+    """
+    reg = set(registered)
+    best_reg: dict[str, int] = {}
+    best_any: dict[str, int] = {}
+    for (a, b), n in inliers.items():
+        best_any[a] = max(best_any.get(a, 0), n)
+        if b in reg:
+            best_reg[a] = max(best_reg.get(a, 0), n)
+    model_of = {n: len(m) for m in submodels for n in m}
+    out = {}
+    for name in names:
+        if name in reg:
+            continue
+        if name in model_of:
+            out[name] = f"in a separate sub-model of {model_of[name]} images"
+        elif best_any.get(name, 0) == 0:
+            out[name] = "no verified matches"
+        elif best_reg.get(name, 0) == 0:
+            out[name] = (f"verified matches only with unregistered images (at most "
+                         f"{best_any[name]} inliers)")
+        elif best_reg[name] < min_matches:
+            out[name] = f"too few inlier matches with registered images ({best_reg[name]})"
+        else:
+            out[name] = f"pose not found ({best_reg[name]} inlier matches with a registered image)"
+    return out
+
+
+def _retry_pairs(missing: Sequence[str], names: Sequence[str],
+                 skip: set[tuple[str, str]], budget: int = RETRY_MAX_PAIRS
+                 ) -> list[tuple[str, str]]:
+    """Pairs of each missing image with every other image not yet matched, within budget.
+
+    Over budget, each missing image is paired with an evenly spaced subset of the others.
+    """
+    if not missing:
+        return []
+    per_image = max(1, budget // len(missing))
+    out = set()
+    for name in missing:
+        others = [n for n in names if n != name and tuple(sorted((name, n))) not in skip]
+        if len(others) > per_image:
+            others = [others[i] for i in np.linspace(0, len(others) - 1, per_image).astype(int)]
+        out.update(tuple(sorted((name, n))) for n in others)
+    return sorted(out)
 
 
 def _largest(recs: dict) -> tuple[object | None, int]:
@@ -458,14 +582,14 @@ def _centres(rec) -> dict[str, np.ndarray]:
             for i in rec.reg_image_ids()}
 
 
-def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "sequential",
+def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "auto",
             camera_model: str = "SIMPLE_RADIAL",
             intrinsics: Camera | Sequence[float] | str | os.PathLike | None = None,
             refine_intrinsics: bool | None = None, scale_from: ScaleFrom | str | None = None,
             overlap: int = 10, loop_closure: bool = True,
             vocab_tree: str | os.PathLike | None = None, max_features: int = 4096,
             max_image_size: int = 2000, first_octave: int | None = None,
-            mesh: str | None = "heightfield", min_registered: float = 0.5,
+            mesh: str | None = "auto", min_registered: float = 0.5, retry: bool = True,
             options: ImageOptions | None = None, threads: int = -1, seed: int = 0,
             overwrite: bool = False, progress: StageProgress | None = None) -> SfmResult:
     """Reconstruct a survey's cameras and sparse points with COLMAP; write ``SURVEY/sfm``.
@@ -474,8 +598,9 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "sequential",
     ----------
     survey_root : path-like
         The survey folder; its ``images/`` are used (one camera, same size).
-    matcher : {"sequential", "exhaustive", "spatial"}
-        See the module docstring.
+    matcher : {"auto", "sequential", "exhaustive", "spatial"}
+        See the module docstring; ``"auto"``: exhaustive up to :data:`AUTO_EXHAUSTIVE_MAX`
+        images, else sequential.
     camera_model : str
         COLMAP camera model to estimate (or of ``intrinsics`` given as numbers).
     intrinsics : Camera, sequence of float, or path, optional
@@ -495,10 +620,15 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "sequential",
     max_features, max_image_size, first_octave : int
         SIFT settings; ``first_octave`` defaults to -1 (upsampled, more features) for
         images under 600 px wide and 0 above.
-    mesh : {"heightfield", "poisson"} or None
-        Also write ``SURVEY/mesh.ply`` from the sparse points.
+    mesh : {"auto", "heightfield", "poisson"} or None
+        Also write ``SURVEY/mesh.ply`` from the sparse points; ``"auto"``: a heightfield for a
+        downward survey, no mesh for an oblique one (its range maps then come from the points,
+        see :func:`seacolour.sfm.meshing.survey_geometry`).
     min_registered : float
         Fail if fewer than this fraction of the images register.
+    retry : bool
+        Match the images left out with all others and continue the mapping (see the module
+        docstring).
     options : ImageOptions, optional
         How to read the survey images (bit depth, Bayer pattern, sRGB).
     threads : int
@@ -509,7 +639,7 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "sequential",
         Replace an existing ``SURVEY/sfm`` model and mesh.
     progress : callable, optional
         ``progress(stage, done, total)``; stages ``images``, ``features``, ``matching``,
-        ``mapping``, ``loop closure``, ``write``.
+        ``mapping``, ``loop closure``, ``retry``, ``write``.
 
     Returns
     -------
@@ -528,7 +658,9 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "sequential",
 
     survey = discover_survey(survey_root)
     if matcher not in MATCHERS:
-        raise ValueError(f"matcher must be one of {', '.join(MATCHERS)}, got {matcher!r}")
+        raise ValueError(f"matcher must be one of {', '.join(MATCHERS[1:])}, got {matcher!r} "
+                         f"(or auto, the default: exhaustive up to {AUTO_EXHAUSTIVE_MAX} "
+                         "images, else sequential)")
     if isinstance(scale_from, str):
         scale_from = parse_scale_from(scale_from)
     if scale_from is not None and not isinstance(scale_from, (BaselineScale, NavScale)):
@@ -545,8 +677,9 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "sequential",
         raise ValueError(f"min_registered must be in [0, 1], got {min_registered!r}")
     from seacolour.sfm.meshing import MESH_METHODS
 
-    if mesh is not None and mesh not in MESH_METHODS:
-        raise ValueError(f"mesh must be one of {', '.join(MESH_METHODS)} or None, got {mesh!r}")
+    if mesh is not None and mesh != "auto" and mesh not in MESH_METHODS:
+        raise ValueError(f"mesh must be one of {', '.join(MESH_METHODS)} or None, got {mesh!r} "
+                         "(or auto, the default: a heightfield for a downward survey)")
     if vocab_tree is not None and not Path(vocab_tree).is_file():
         # COLMAP aborts the whole process (not an exception) on a missing vocabulary tree.
         raise ValueError(f"{vocab_tree}: no such vocabulary tree file")
@@ -560,6 +693,10 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "sequential",
     names, size = _survey_images(survey)
     if len(names) < 2:
         raise SurveyError(f"{survey.images_dir}: SfM needs at least 2 images, got {len(names)}")
+    if matcher == "auto":
+        matcher = "exhaustive" if len(names) <= AUTO_EXHAUSTIVE_MAX else "sequential"
+        log.info("matcher auto: %s for %d images (exhaustive up to %d: %d pairs)", matcher,
+                 len(names), AUTO_EXHAUSTIVE_MAX, len(names) * (len(names) - 1) // 2)
     known = _intrinsics(intrinsics, camera_model, size)
     if known is None:
         _n_params(camera_model)
@@ -651,7 +788,7 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "sequential",
         options.ba_refine_principal_point = False
         options.ba_refine_extra_params = refine
 
-        def mapping(stage: str) -> tuple[object | None, int]:
+        def mapping(stage: str, start: object | None = None) -> tuple[object | None, list]:
             out = work / stage.replace(" ", "_")
             out.mkdir()
             count = [0]
@@ -660,13 +797,20 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "sequential",
                 count[0] += 1
                 report(stage, min(count[0], len(names)), len(names))
 
-            recs = pycolmap.incremental_mapping(database, images, out, options,
-                                                next_image_callback=next_image)
-            rec, n_models = _largest(recs)
+            extra = {}
+            if start is not None:  # continue from this model
+                (out / "input").mkdir()
+                start.write(str(out / "input"))
+                extra["input_path"] = str(out / "input")
+                (out / "models").mkdir()
+            recs = pycolmap.incremental_mapping(database, images, out / "models" if extra
+                                                else out, options,
+                                                next_image_callback=next_image, **extra)
+            rec, _ = _largest(recs)
             report(stage, len(names), len(names))
-            return rec, n_models
+            return rec, [r for r in recs.values() if r is not rec]
 
-        rec, n_models = mapping("mapping")
+        rec, others = mapping("mapping")
         if rec is not None and matcher == "sequential" and loop_closure:
             centres = _centres(rec)
             reg = sorted(centres)
@@ -677,16 +821,40 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "sequential",
                 imported.match_list_path = _pairs_file(work / "loop_pairs.txt", pairs)
                 pycolmap.match_image_pairs(database, matching_options=matching,
                                            pairing_options=imported, device=device)
-                again, n_again = mapping("loop closure")
+                again, others_again = mapping("loop closure")
                 if again is not None and again.num_reg_images() >= rec.num_reg_images():
-                    rec, n_models = again, n_again
+                    rec, others = again, others_again
+        if rec is not None and retry and rec.num_reg_images() < len(names):
+            done = {rec.image(i).name for i in rec.reg_image_ids()}
+            missing = [n for n in names if n not in done]
+            pairs = _retry_pairs(missing, names, _matched_pairs(database))
+            if pairs:
+                imported = pycolmap.ImportedPairingOptions()
+                imported.match_list_path = _pairs_file(work / "retry_pairs.txt", pairs)
+                pycolmap.match_image_pairs(database, matching_options=matching,
+                                           pairing_options=imported, device=device)
+            before = rec.num_reg_images()
+            again, others_again = mapping("retry", start=rec)
+            if again is not None and again.num_reg_images() > before:
+                log.info("retry of %d unregistered images (%d new pairs): %d registered",
+                         len(missing), len(pairs), again.num_reg_images() - before)
+                rec, others = again, others_again
     registered = [] if rec is None else sorted(rec.image(i).name for i in rec.reg_image_ids())
     unregistered = [n for n in names if n not in set(registered)]
+    n_models = 0 if rec is None else 1 + len(others)
+    reasons = unregistered_reasons(
+        names, registered, _inlier_counts(database),
+        [[r.image(i).name for i in r.reg_image_ids()] for r in others],
+        min_matches=options.min_num_matches) if unregistered else {}
+    if unregistered:
+        log.warning("%d of %d images registered; not registered: %s", len(registered),
+                    len(names), "; ".join(f"{n} ({reasons[n]})" for n in unregistered))
     if len(registered) < max(2, math.ceil(float(min_registered) * len(names))):
         listed = ", ".join(unregistered[:10]) + (f" and {len(unregistered) - 10} more"
                                                  if len(unregistered) > 10 else "")
         hint = "check overlap and texture" + (", pass known intrinsics" if known is None
-                                              else "") + ", or try matcher 'exhaustive'"
+                                              else "") + (", or try matcher 'exhaustive'"
+                                                          if matcher != "exhaustive" else "")
         raise SurveyError(f"{survey.images_dir}: only {len(registered)} of {len(names)} images "
                           f"registered (need {100 * float(min_registered):.0f}%); not "
                           f"registered: {listed}; {hint}")
@@ -709,10 +877,23 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "sequential",
     cam = rec.camera(next(iter(rec.cameras)))
     camera = Camera(cam.model.name, int(cam.width), int(cam.height),
                     tuple(float(p) for p in cam.params))
+    geometry = None
+    if mesh == "auto":
+        from seacolour.sfm.meshing import model_geometry
+
+        geometry = model_geometry(sfm_dir)
+        log.info("%s", geometry.message)
+        mesh = geometry.method if geometry.method in MESH_METHODS else None
+        if mesh is None and mesh_path.exists():  # in the frame of the model just replaced
+            mesh_path.unlink()
+            log.info("removed %s (made for the replaced model)", mesh_path)
     meta = {"units": "metres" if metric else "model",
             "scale_from": None if scale_from is None else _describe(scale_from),
             "scale": scale, "alignment_rms_m": rms, "matcher": matcher,
-            "registered": len(registered), "unregistered": unregistered,
+            "registered": len(registered), "images": len(names),
+            "unregistered": [{"name": n, "reason": reasons[n]} for n in unregistered],
+            "models": n_models,
+            "geometry": None if geometry is None else geometry.to_dict(),
             "camera": {"model": camera.model, "params": list(camera.params),
                        "fixed": not refine},
             "pycolmap": pycolmap.__version__}
@@ -727,7 +908,8 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "sequential",
     else:
         report("write", 1, 1)
     return SfmResult(sfm_dir, written_mesh, registered, unregistered, rec.num_points3D(),
-                     camera, metric, scale, rms, n_models, database)
+                     camera, metric, scale, rms, n_models, database, reasons, matcher,
+                     geometry)
 
 
 def _describe(scale_from: ScaleFrom) -> str:
