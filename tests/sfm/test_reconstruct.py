@@ -278,8 +278,11 @@ def _centre_rms(result, truth) -> float:
     return float(np.sqrt(np.mean(np.sum((dst - (s * src @ r.T + t)) ** 2, axis=1))))
 
 
-def test_sequential_matching_loses_shuffled_images_and_the_retry_finds_them(shuffled, tmp_path):
+def test_sequential_matching_loses_shuffled_images_and_the_retry_finds_them(shuffled, tmp_path,
+                                                                           monkeypatch):
     import json
+
+    import seacolour.sfm.meshing as meshing
 
     images, truth = shuffled
     camera = next(iter(truth.values())).camera
@@ -295,10 +298,20 @@ def test_sequential_matching_loses_shuffled_images_and_the_retry_finds_them(shuf
     assert meta["unregistered"][0]["reason"] == lost.reasons[lost.unregistered[0]]
     assert meta["registered"] == len(lost.registered) and meta["images"] == len(truth)
 
-    found = run_sfm(_copy_survey(images, tmp_path / "b"), **common)  # retry: default
+    # retry (the default); mesh auto deciding "oblique" (pretended): no mesh, and the stale
+    # mesh of an earlier model is removed
+    oblique = meshing.SurveyGeometry("points", 55.0, 1.0, (0.0, 1.0, 0.0), 100, 24)
+    monkeypatch.setattr(meshing, "model_geometry", lambda sfm: oblique)
+    root = _copy_survey(images, tmp_path / "b")
+    (root / "mesh.ply").write_text("stale")
+    found = run_sfm(root, overwrite=True, **{**common, "mesh": "auto"})
     assert found.registered == sorted(truth) and found.unregistered == []
     assert found.reasons == {} and found.n_models == 1
     assert _centre_rms(found, truth) < 0.02  # the retried images are where they belong
+    assert found.mesh is None and not (root / "mesh.ply").exists()
+    assert found.geometry is oblique
+    meta = json.loads((root / "sfm" / "seacolour.json").read_text())
+    assert meta["geometry"]["method"] == "points" and meta["geometry"]["view_angle_deg"] == 55
 
 
 def test_auto_matcher_registers_shuffled_images_from_the_cli(shuffled, tmp_path):
