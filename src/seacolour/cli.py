@@ -155,11 +155,14 @@ BitDepth = Annotated[int | None, typer.Option(
     help="Significant bits of 16-bit images (e.g. 12 for right-aligned 12-bit data).")]
 Bayer = Annotated[str | None, typer.Option(
     "--bayer", help="Bayer pattern of single-channel raw images: RGGB, BGGR, GRBG or GBRG.")]
-Srgb = Annotated[bool, typer.Option(
-    "--srgb", help="Images are sRGB-encoded: linearise on read (default: linear values).")]
+Srgb = Annotated[bool | None, typer.Option(
+    "--srgb/--linear", show_default=False,
+    help="Force the images' encoding: sRGB (linearised on read) or linear sensor values. "
+         "Default: detected per file (ICC profile, EXIF colour space, PNG sRGB/gAMA; "
+         "otherwise 8-bit = sRGB, 16-bit and float = linear).")]
 
 
-def image_options(bit_depth: int | None, bayer: str | None, srgb: bool):
+def image_options(bit_depth: int | None, bayer: str | None, srgb: bool | None):
     from seacolour.survey import ImageOptions
 
     return ImageOptions(bit_depth=bit_depth, bayer=bayer, srgb=srgb)
@@ -206,7 +209,7 @@ def _print_metrics(rows: dict[str, dict]) -> None:
     from rich.table import Table
 
     has_truth = any("albedo_r2" in m for m in rows.values())
-    table = Table(title="inconsistency index (lower is better)"
+    table = Table(title="inconsistency index on the mesh and on SfM tracks (lower is better)"
                   + (" | albedo R² (higher is better)" if has_truth else ""))
     table.add_column("images", no_wrap=True)
     for key in ("R", "G", "B", "mean"):
@@ -215,6 +218,11 @@ def _print_metrics(rows: dict[str, dict]) -> None:
         for key in ("R", "G", "B"):
             table.add_column(f"R² {key}", justify="right")
     table.add_column("cast", justify="right")
+    has_tracks = any("held_out_index" in m for m in rows.values())
+    if has_tracks:
+        table.add_column("tracks", justify="right")
+        table.add_column("held-out", justify="right")
+        table.add_column("structure", justify="right")
     for name, metrics in rows.items():
         cells = [name, *(f"{metrics['inconsistency_index'][k]:.3f}"
                          for k in ("R", "G", "B", "mean"))]
@@ -222,8 +230,35 @@ def _print_metrics(rows: dict[str, dict]) -> None:
             r2 = metrics.get("albedo_r2", {})
             cells += [f"{r2[k]:.3f}" if k in r2 else "-" for k in ("R", "G", "B")]
         cells.append(f"{metrics['colour_cast']:.3f}")
+        if has_tracks:
+            for key in ("correspondence_index", "held_out_index"):
+                cells.append(f"{metrics[key]['mean']:.3f}" if key in metrics else "-")
+            cells.append(f"{metrics.get('structure_kept', 1.0):.3f}")
         table.add_row(*cells)
     Console().print(table)
+
+
+def _selection_lines(selection: dict | None) -> list[str]:
+    """How --mode auto chose, one line per candidate."""
+    if not selection:
+        return []
+    if not selection.get("scored"):
+        return [f"mode chosen by auto: {selection['chosen']} (unverified: "
+                f"{selection.get('why')})"]
+    raw = selection["raw"]["held_out"]["mean"]
+    lines = [f"mode chosen by auto: {selection['chosen']} (held-out inconsistency on "
+             f"{selection['held_out_tracks']} SfM tracks in {selection['images_scored']} "
+             f"images; raw {raw:.4f}"
+             + ("" if selection.get("beats_raw") else "; NO mode beats the raw images") + ")"]
+    for mode, score in selection["candidates"].items():
+        held = score["held_out"]
+        value = "-" if held is None else f"{held['mean']:.4f}"
+        why = selection["not_chosen"].get(mode, "chosen")
+        lines.append(f"  {mode:12s} held-out {value}  structure {score['structure']:.3f}  "
+                     f"{why}")
+    for mode, why in selection.get("not_applicable", {}).items():
+        lines.append(f"  {mode:12s} not applicable: {why}")
+    return lines
 
 
 def _refuse_overwrite(path: Path, overwrite: bool) -> None:
@@ -247,7 +282,7 @@ def evaluate(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --json file.")] = False,
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
-    srgb: Srgb = False,
+    srgb: Srgb = None,
 ) -> None:
     """Cross-view inconsistency index (and albedo R² with --truth) of an image set."""
     from seacolour.evaluate import evaluate_survey
@@ -270,7 +305,7 @@ def check(
     survey: Annotated[Path, typer.Argument(help="Survey folder to validate.")],
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
-    srgb: Srgb = False,
+    srgb: Srgb = None,
 ) -> None:
     """Validate a survey folder against the contract, reading every image and range map."""
     from seacolour.progress import track
@@ -421,7 +456,7 @@ def sfm_command(
     overwrite: Overwrite = False,
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
-    srgb: Srgb = False,
+    srgb: Srgb = None,
 ) -> None:
     """Structure from motion with COLMAP (pycolmap) on images/, then range maps."""
     from seacolour.ranges import compute_ranges
@@ -466,20 +501,33 @@ def sfm_command(
 
 
 Mode = Annotated[str, typer.Option(
-    help="greyworld: per channel (Eq. 8-14); pixel: per pixel (Eq. 15-17); attenuation: per "
-         "pixel and range (Eq. 18-22); multiview: water, strobes and lighting calibrated from "
-         "surface points seen in several images (needs sfm/ and a mesh).")]
+    help="auto: fit every applicable mode and keep the one most consistent on held-out SfM "
+         "tracks that keeps image structure, or none when no mode beats the raw images; "
+         "none: exposure normalisation only; greyworld: per channel (Eq. 8-14); pixel: per "
+         "pixel (Eq. 15-17); attenuation: per pixel and range (Eq. 18-22); multiview: water, "
+         "strobes and lighting calibrated from surface points seen in several images (needs "
+         "sfm/ and a mesh).")]
+ExposureOpt = Annotated[str, typer.Option(
+    "--exposure", help="Per-image exposure normalisation: auto (EXIF exposure time, "
+                       "f-number and ISO when every image has them, else fitted to the SfM "
+                       "tracks), exif, tracks or off.")]
+OutputEncoding = Annotated[str, typer.Option(
+    "--output-encoding", help="auto (as the input images; JPEG outputs are sRGB), srgb or "
+                              "linear.")]
 Robust = Annotated[bool, typer.Option(
     help="Attenuation fit robust to coloured material at biased ranges (range-stratified, "
          "Huber-weighted; beyond the paper).")]
 RigOpt = Annotated[Path | None, typer.Option(
     help="Mode multiview: strobe rig JSON (positions and axes in the camera frame); by "
          "default a symmetric pair is fitted.")]
-TargetMean = Annotated[float, typer.Option("--target-mean", min=0.0, max=1.0,
-                                           help="Desired mean of every channel.")]
-TargetStd = Annotated[float, typer.Option("--target-std", max=0.5,
-                                          help="Desired standard deviation of every channel "
-                                               "(beyond 0.5 most pixels would clip).")]
+TargetMean = Annotated[float | None, typer.Option(
+    "--target-mean", min=0.0, max=1.0, show_default=False,
+    help="Desired mean of every channel (linear). Default: the survey's own level, so the "
+         "images keep their brightness (the paper uses 0.5).")]
+TargetStd = Annotated[float | None, typer.Option(
+    "--target-std", max=0.5, show_default=False,
+    help="Desired standard deviation of every channel (linear; beyond 0.5 most pixels would "
+         "clip). Default: the survey's own contrast (the paper uses 0.16).")]
 # Upper bounds keep the statistics in memory: at 1360x1024, 256 bins take 1.6 GB at grid 4.
 Bins = Annotated[int, typer.Option(min=1, max=256,
                                    help="Range bins of the attenuation statistics.")]
@@ -489,7 +537,9 @@ Grid = Annotated[int, typer.Option(min=1, max=64,
                                         "resolution.")]
 Sample = Annotated[int, typer.Option(min=0, help="Statistics from a seeded random subsample "
                                      "of at most this many images (0: all images).")]
-Format = Annotated[str, typer.Option("--format", help="png16, tif16 or jpg8.")]
+Format = Annotated[str, typer.Option(
+    "--format", help="auto (the input's container: JPEG in, JPEG out; TIFF -> 16-bit TIFF; "
+                     "PNG -> 16-bit PNG), png16, tif16 or jpg8.")]
 Overwrite = Annotated[bool, typer.Option(help="Replace existing outputs.")]
 
 
@@ -497,13 +547,13 @@ Overwrite = Annotated[bool, typer.Option(help="Replace existing outputs.")]
 @handle_errors
 def fit(
     survey: Annotated[Path, typer.Argument(help="Survey folder.")],
-    mode: Mode = "attenuation",
+    mode: Mode = "auto",
     robust: Robust = False,
     rig: RigOpt = None,
     out: Annotated[Path | None, typer.Option(help="Model file (default: "
                                              "SURVEY/seacolour/model.npz).")] = None,
-    target_mean: TargetMean = 0.5,
-    target_std: TargetStd = 0.16,
+    target_mean: TargetMean = None,
+    target_std: TargetStd = None,
     bins: Bins = 32,
     grid: Grid = 4,
     sample: Sample = 200,
@@ -514,7 +564,8 @@ def fit(
     overwrite: Overwrite = False,
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
-    srgb: Srgb = False,
+    srgb: Srgb = None,
+    exposure: ExposureOpt = "auto",
 ) -> None:
     """Fit the survey's correction model: one streaming statistics pass, then the fit."""
     from seacolour.pipeline import fit_survey
@@ -524,7 +575,8 @@ def fit(
                           target_std=target_std, bins=bins, grid=grid, sample=sample or None,
                           seed=seed, options=image_options(bit_depth, bayer, srgb),
                           scheduler=scheduler, workers=workers, strict=strict, rig=rig,
-                          robust=robust, overwrite=overwrite, progress=bar)
+                          robust=robust, exposure=exposure, overwrite=overwrite,
+                          progress=bar)
     log.info("model written to %s (inspect it with `seacolour inspect %s`)", path, path)
 
 
@@ -534,14 +586,15 @@ def correct(
     survey: Annotated[Path, typer.Argument(help="Survey folder.")],
     model: Annotated[Path, typer.Option(help="Model file from `seacolour fit`.")],
     out: Annotated[Path, typer.Option(help="Folder for the corrected images.")],
-    fmt: Format = "png16",
+    fmt: Format = "auto",
+    output_encoding: OutputEncoding = "auto",
     scheduler: SchedulerOpt = "local",
     workers: Workers = None,
     strict: Strict = False,
     overwrite: Overwrite = False,
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
-    srgb: Srgb = False,
+    srgb: Srgb = None,
 ) -> None:
     """Correct every survey image with a model; one output per input stem.
 
@@ -551,7 +604,8 @@ def correct(
     from seacolour.pipeline import correct_survey
 
     with progress_bar("correct") as bar:
-        result = correct_survey(survey, model, out, fmt=fmt, overwrite=overwrite,
+        result = correct_survey(survey, model, out, fmt=fmt, output_encoding=output_encoding,
+                                overwrite=overwrite,
                                 options=image_options(bit_depth, bayer, srgb),
                                 scheduler=scheduler, workers=workers, strict=strict,
                                 progress=bar)
@@ -564,7 +618,7 @@ def correct(
 def run(
     survey: Annotated[Path, typer.Argument(help="Survey folder.")],
     out: Annotated[Path, typer.Option(help="Run folder: model, corrected images, metrics.")],
-    mode: Mode = "attenuation",
+    mode: Mode = "auto",
     robust: Robust = False,
     rig: RigOpt = None,
     compare: Annotated[bool, typer.Option(help="Also correct with the other modes (into "
@@ -575,9 +629,10 @@ def run(
     make_report: Annotated[bool, typer.Option(
         "--report/--no-report", help="Also write the plots, consistency maps, textured model "
                                      "and the HTML report (needs the survey's sfm/).")] = True,
-    fmt: Format = "png16",
-    target_mean: TargetMean = 0.5,
-    target_std: TargetStd = 0.16,
+    fmt: Format = "auto",
+    output_encoding: OutputEncoding = "auto",
+    target_mean: TargetMean = None,
+    target_std: TargetStd = None,
     bins: Bins = 32,
     grid: Grid = 4,
     sample: Sample = 200,
@@ -588,13 +643,15 @@ def run(
     overwrite: Overwrite = False,
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
-    srgb: Srgb = False,
+    srgb: Srgb = None,
+    exposure: ExposureOpt = "auto",
 ) -> None:
     """Fit, correct, evaluate and report in one go; metrics.json lands beside the images."""
     from seacolour.pipeline import run_survey
 
     with staged_progress() as stage:
         result = run_survey(survey, out, mode=mode, compare=compare, fmt=fmt,
+                            output_encoding=output_encoding, exposure=exposure,
                             target_mean=target_mean, target_std=target_std, bins=bins,
                             grid=grid, sample=sample or None, seed=seed, truth=truth,
                             report=make_report, command=shlex.join(["seacolour", *sys.argv[1:]]),
@@ -631,7 +688,7 @@ def texture(
     overwrite: Overwrite = False,
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
-    srgb: Srgb = False,
+    srgb: Srgb = None,
 ) -> None:
     """Project an image set onto the survey mesh: a colour-consistent textured model."""
     from seacolour.texture import texture_model
@@ -660,7 +717,7 @@ def consistency(
     overwrite: Overwrite = False,
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
-    srgb: Srgb = False,
+    srgb: Srgb = None,
 ) -> None:
     """Per-vertex variance across overlapping views (paper Sec. IV), side by side per set.
 
@@ -722,7 +779,7 @@ def report(
     overwrite: Overwrite = False,
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
-    srgb: Srgb = False,
+    srgb: Srgb = None,
 ) -> None:
     """One static HTML page (works from file://, no server): metrics, plots, 3D view."""
     from seacolour.report import write_report
@@ -781,12 +838,22 @@ def inspect(
         lines.append("  residual disagreement across views (log, robust): "
                      + ", ".join(f"{k} {v:.3f}" for k, v in mv["residual"].items())
                      + f"; {mv['points']} points, {mv['observations']} observations")
+    lines += _selection_lines(summary.get("selection"))
+    exposure = summary.get("exposure")
+    if exposure:
+        gains = exposure["gains"]
+        lines.append(f"exposure ({exposure['source']}): {len(gains)} images, brightest/darkest "
+                     f"{exposure['spread']:.2f}x"
+                     + (f", residual {exposure['residual']:.3f} (log)"
+                        if exposure["source"] == "correspondences" else ""))
     survey = summary["survey"]
     if survey:
         lines.append(f"survey: {survey.get('root')} ({survey.get('images')} images, "
                      f"{survey.get('images_used')} used for the statistics)")
         for message in survey.get("skipped") or []:
             lines.append(f"  skipped (unreadable): {message}")
+        for message in survey.get("assumptions") or []:
+            lines.append(f"  assumption not met: {message}")
     lines.append("parameters per channel (min / median / max):")
     for name, per_channel in summary["parameters"].items():
         cells = []

@@ -4,6 +4,9 @@
 statistics with :func:`correction_params` (or load one with
 :func:`seacolour.model.load_model`) and apply it with :func:`correct_image`:
 
+* ``"none"`` - exposure normalisation only: each image divided by its exposure factor
+  (:mod:`seacolour.exposure`), no colour or lighting change; the baseline every other mode
+  must beat (``--mode auto``);
 * ``"greyworld"`` - ``I_y = m(lambda) I_x + n(lambda)`` (Eq. 8, 13-14);
 * ``"pixel"`` - ``I_y = m(u, v, lambda) I_x + n(u, v, lambda)`` (Eq. 15-17);
 * ``"attenuation"`` - ``I_y = m(u, v, lambda, d) I_x + n(u, v, lambda, d)`` (Eq. 18-20)
@@ -14,6 +17,9 @@ statistics with :func:`correction_params` (or load one with
 * ``"multiview"`` - beyond the paper: the reflectance of a physical model calibrated from
   cross-view correspondences (:mod:`seacolour.multiview`), balanced by grey world; pixels
   of unknown range use the per-pixel transform.
+
+Every mode first divides the image by its exposure factor (``gain``), when the model has
+per-image exposures.
 """
 
 from __future__ import annotations
@@ -24,11 +30,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from seacolour.exposure import ExposureFit
 from seacolour.fit import (
     STD_FLOOR,
     AttenuationFit,
     check_target,
     fit_attenuation,
+    natural_target,
     upsample_fit,
 )
 from seacolour.multiview import MultiviewFit, correct_multiview
@@ -36,9 +44,11 @@ from seacolour.stats import SurveyStats, check_ranges, global_moments, pixel_mom
 
 __all__ = ["MODES", "PAPER_MODES", "CorrectionParams", "correct_image", "correction_params"]
 
-#: Correction modes, simplest first: the paper's three, then ours.
+#: Correction modes, simplest first: exposure only, the paper's three, then ours.
 PAPER_MODES = ("greyworld", "pixel", "attenuation")
-MODES = (*PAPER_MODES, "multiview")
+MODES = ("none", *PAPER_MODES, "multiview")
+#: Modes whose correction uses the range maps.
+RANGE_MODES = ("attenuation", "multiview")
 
 
 @dataclass(frozen=True, eq=False)
@@ -47,7 +57,7 @@ class CorrectionParams:
 
     Parameters
     ----------
-    mode : {"greyworld", "pixel", "attenuation", "multiview"}
+    mode : {"none", "greyworld", "pixel", "attenuation", "multiview"}
         Which correction :func:`correct_image` applies.
     target_mean, target_std : float
         Desired mean ``mu_y`` and standard deviation ``sigma_y`` of every channel.
@@ -65,6 +75,11 @@ class CorrectionParams:
         Summary of the samples behind the parameters (see :func:`correction_params`).
     survey : dict, optional
         Free-form description of the survey (stored in the model file).
+    exposure : ExposureFit, optional
+        Per-image exposure factors; images are divided by theirs before any correction.
+    selection : dict, optional
+        How ``--mode auto`` chose the mode: every candidate's held-out scores, and why others
+        were not applicable (see :func:`seacolour.pipeline.fit_survey`).
 
     Attributes
     ----------
@@ -88,6 +103,8 @@ class CorrectionParams:
     multiview: MultiviewFit | None = None
     samples: dict = field(default_factory=dict)
     survey: dict = field(default_factory=dict)
+    exposure: ExposureFit | None = None
+    selection: dict = field(default_factory=dict)
     a_star: np.ndarray | None = field(init=False, default=None, repr=False)
     b: np.ndarray | None = field(init=False, default=None, repr=False)
     c: np.ndarray | None = field(init=False, default=None, repr=False)
@@ -124,7 +141,10 @@ class CorrectionParams:
                 # Floor the spread once here: a gain sigma_y / sigma_x stays finite.
                 value = np.maximum(value, dtype(STD_FLOOR))
             put(name, value)
-        for name in ("samples", "survey"):
+        if self.exposure is not None and not isinstance(self.exposure, ExposureFit):
+            raise ValueError(f"exposure must be an ExposureFit, got "
+                             f"{type(self.exposure).__name__}")
+        for name in ("samples", "survey", "selection"):
             if not isinstance(getattr(self, name), dict):
                 raise ValueError(f"{name} must be a dict, got {type(getattr(self, name)).__name__}")
         fit = self.fit
@@ -170,6 +190,24 @@ class CorrectionParams:
         """Reason name -> number of (cell, channel) fits; empty without a fit."""
         return dict(self.fit.diagnostics) if self.fit is not None else {}
 
+    def gain(self, stem: str) -> float:
+        """Exposure factor of image ``stem`` (1 without exposures or for an unknown stem)."""
+        return 1.0 if self.exposure is None else self.exposure.gain(stem)
+
+    def with_mode(self, mode: str) -> CorrectionParams:
+        """The same statistics, fits and exposures, applied with another mode.
+
+        The fits are kept whatever the mode, so one model can be applied (``--compare``)
+        and inspected in every mode it was fitted for.
+        """
+        return CorrectionParams(
+            mode=mode, target_mean=self.target_mean, target_std=self.target_std,
+            height=self.height, width=self.width, global_mean=self.global_mean,
+            global_std=self.global_std, pixel_mean=self.pixel_mean, pixel_std=self.pixel_std,
+            fit=self.fit, multiview=self.multiview,
+            samples=self.samples, survey=self.survey, exposure=self.exposure,
+            selection=self.selection)
+
 
 def _summary(values: np.ndarray) -> dict:
     if values.size == 0:
@@ -180,9 +218,11 @@ def _summary(values: np.ndarray) -> dict:
 
 def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
                       fit: AttenuationFit | None = None,
-                      multiview: MultiviewFit | None = None, target_mean: float = 0.5,
-                      target_std: float = 0.16, survey: dict | None = None,
-                      fit_options: dict | None = None) -> CorrectionParams:
+                      multiview: MultiviewFit | None = None,
+                      target_mean: float | None = None, target_std: float | None = None,
+                      survey: dict | None = None,
+                      fit_options: dict | None = None,
+                      exposure: ExposureFit | None = None) -> CorrectionParams:
     """Correction parameters from survey statistics.
 
     Parameters
@@ -197,11 +237,16 @@ def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
     multiview : MultiviewFit, optional
         The calibrated model (required for mode ``"multiview"``).
     target_mean, target_std : float, optional
-        Desired mean and standard deviation (the paper's 0.5 and 0.16).
+        Desired mean and standard deviation of every channel; by default the survey's own
+        level and contrast (:func:`seacolour.fit.natural_target`; the paper uses 0.5 and
+        0.16, which turns dark real surveys into a bright haze).
     survey : dict, optional
         Free-form survey description carried into the model file.
     fit_options : dict, optional
         Keyword arguments of :func:`seacolour.fit.fit_attenuation`.
+    exposure : ExposureFit, optional
+        The images' exposure factors (``stats`` must have been gathered on images divided
+        by them).
 
     Returns
     -------
@@ -214,6 +259,10 @@ def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
         raise ValueError(f"stats must be a SurveyStats, got {type(stats).__name__}")
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    g_mean, g_std = global_moments(stats)
+    natural = natural_target(g_mean, g_std)
+    target_mean = natural[0] if target_mean is None else target_mean
+    target_std = natural[1] if target_std is None else target_std
     check_target(target_mean, target_std)
     if fit is not None and fit_options:
         raise ValueError("pass either fit or fit_options, not both")
@@ -222,7 +271,6 @@ def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
     if fit is not None and (fit.height, fit.width, fit.grid) != (stats.height, stats.width,
                                                                  stats.grid):
         raise ValueError("fit does not belong to stats (image size or grid differ)")
-    g_mean, g_std = global_moments(stats)
     p_mean, p_std = pixel_moments(stats)
     samples = {
         "images": stats.n_images,
@@ -237,7 +285,11 @@ def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
         mode=mode, target_mean=target_mean, target_std=target_std, height=stats.height,
         width=stats.width, global_mean=g_mean, global_std=g_std,
         pixel_mean=p_mean.astype(np.float32), pixel_std=p_std.astype(np.float32), fit=fit,
-        multiview=multiview, samples=samples, survey=dict(survey or {}))
+        multiview=multiview, samples=samples, survey=dict(survey or {}), exposure=exposure)
+
+
+SPREAD_RATIO = 0.25
+"""Least spread of the attenuation model, as a share of the pixel's own (Eq. 22's sigma(d))."""
 
 
 @njit(cache=True, nogil=True)
@@ -260,6 +312,7 @@ def _correct_greyworld(image, gain, offset, out):
 @njit(cache=True, nogil=True)
 def _correct_pixelwise(image, ranges, use_range, a_star, b, c, sigma_r, reason,
                        p_mean, p_std, d_lo, d_hi, mu_y, sigma_y, floor, out):
+    ratio = np.float32(SPREAD_RATIO)
     # float32 arithmetic (the maps are float32): twice as fast as float64, exp above all,
     # and its rounding (1e-7 relative) is far below a 16-bit output's step (1.5e-5).
     height, width, _ = image.shape
@@ -278,6 +331,12 @@ def _correct_pixelwise(image, ranges, use_range, a_star, b, c, sigma_r, reason,
                     g = a_star[v, u, ch] * math.exp(-b[v, u, ch] * d)
                     mu = g + c[v, u, ch]
                     sd = g * sigma_r[v, u, ch]
+                    # A curve fitted to few or scene-dominated samples can predict almost
+                    # no spread at some range: its gain then turns noise into black, blue
+                    # and red speckle. Bound the gain at SPREAD_RATIO times the pixel's.
+                    bound = ratio * p_std[v, u, ch]
+                    if sd < bound:
+                        sd = bound
                 else:
                     mu = p_mean[v, u, ch]
                     sd = p_std[v, u, ch]
@@ -294,7 +353,7 @@ _DUMMY_REASON = np.ones((1, 1, 3), dtype=np.uint8)
 
 def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: CorrectionParams,
                   target_mean: float | None = None, target_std: float | None = None,
-                  rays: np.ndarray | None = None) -> np.ndarray:
+                  rays: np.ndarray | None = None, gain: float = 1.0) -> np.ndarray:
     """Correct one image (Eq. 8, 15 or 18, or the multiview model, by ``params.mode``).
 
     Parameters
@@ -314,6 +373,9 @@ def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: Correcti
         ``(H, W, 3)`` unit camera-frame pixel rays of the image's camera; mode
         ``"multiview"`` needs them (with the range map) to place each pixel's surface point.
         Without them, or without a range map, it falls back to the per-pixel transform.
+    gain : float
+        The image's exposure factor (``params.gain(stem)``): the image is divided by it
+        first, as the statistics were.
 
     Returns
     -------
@@ -337,8 +399,15 @@ def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: Correcti
     mu_y, sigma_y = check_target(
         params.target_mean if target_mean is None else target_mean,
         params.target_std if target_std is None else target_std)
+    if not (isinstance(gain, (int, float, np.floating)) and math.isfinite(gain) and gain > 0):
+        raise ValueError(f"gain must be a finite number > 0, got {gain!r}")
     image = np.ascontiguousarray(image)
+    if gain != 1.0:
+        image = image / np.float32(gain)
     out = np.empty((h, w, 3), dtype=np.float32)
+    if params.mode == "none":
+        np.clip(np.nan_to_num(image, nan=0.0), 0.0, 1.0, out=out)
+        return out
     if params.mode == "greyworld":
         gain = sigma_y / params.global_std
         _correct_greyworld(image, gain, mu_y - gain * params.global_mean, out)

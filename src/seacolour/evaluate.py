@@ -50,6 +50,8 @@ from seacolour.survey.io import (
 
 CHANNELS = ("R", "G", "B")
 _DISTORTION_FREE = ("SIMPLE_PINHOLE", "PINHOLE")
+NO_SPREAD = 1e-10
+"""Variance of all samples below which an image set counts as constant (not scorable)."""
 RANGE_TOLERANCE = 0.02
 """Relative range agreement for a point to count as seen: ``|map - distance| <= 2% distance``."""
 
@@ -484,10 +486,15 @@ def inconsistency_index(point_stats: PointStats, min_views: int = 3
     Returns
     -------
     index : dict
-        ``{"R", "G", "B", "mean"}``: per-channel indices and their mean; 0.0 where the samples
-        have no variance at all.
+        ``{"R", "G", "B", "mean"}``: per-channel indices and their mean.
     kept : int
         Number of points used.
+
+    Raises
+    ------
+    ValueError
+        If a channel's samples have no spread (variance below ``NO_SPREAD``): a constant
+        image set would otherwise score a perfect 0.
     """
     if not isinstance(point_stats, PointStats):
         raise ValueError(f"point_stats must be a PointStats, got {type(point_stats).__name__}")
@@ -507,9 +514,14 @@ def inconsistency_index(point_stats: PointStats, min_views: int = 3
     within = PointStats(point_stats.count[keep], sums, sumsq).variance(ddof=1).mean(axis=0)
     n = count.sum()
     total = np.maximum(sumsq.sum(axis=0) - sums.sum(axis=0) ** 2 / n, 0.0) / n
-    with np.errstate(invalid="ignore", divide="ignore"):
-        index = np.where(total > 0, within / total, 0.0)
-    return _channel_dict(index), kept
+    # A set without spread is not consistent but destroyed (a constant or black image):
+    # refuse to score it, where 0 would rank it best.
+    flat = total <= NO_SPREAD
+    if flat.any():
+        names = ", ".join(c for c, f in zip(CHANNELS, flat, strict=True) if f)
+        raise ValueError(f"the samples have no spread in channel {names} (a constant image "
+                         "cannot be scored for consistency)")
+    return _channel_dict(within / total), kept
 
 
 # --------------------------------------------------------------------------------------------
@@ -665,7 +677,9 @@ def _read_albedo(path: Path, shape: tuple[int, int]) -> np.ndarray:
 def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLike,
                     truth_dir: str | os.PathLike | None = None, *, n_points: int = 20000,
                     seed: int = 0, options: ImageOptions | None = None,
-                    progress: Progress | None = None, min_views: int = 3) -> dict:
+                    progress: Progress | None = None, min_views: int = 3,
+                    reference: str | os.PathLike | None = None,
+                    reference_options: ImageOptions | None = None) -> dict:
     """Score an image set of a survey for cross-view consistency (and against truth).
 
     Parameters
@@ -689,13 +703,23 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
         ``progress(done, total)`` per image pass (twice per image when back-projecting).
     min_views : int
         Fewest images a point must be seen in to count.
+    reference : path-like, optional
+        The raw images the evaluated set was corrected from (the survey's ``images/``):
+        adds ``structure_kept``, the median over images of
+        :func:`seacolour.correspondence.structure_kept`.
+    reference_options : ImageOptions, optional
+        How to read the reference images.
 
     Returns
     -------
     dict
-        ``{"inconsistency_index": {"R", "G", "B", "mean"}, "albedo_r2": {"R", "G", "B",
-        "mean"}`` (only with ``truth_dir``) ``, "colour_cast": float, "points": int (points
-        kept), "images": int (images evaluated)}``.
+        ``{"inconsistency_index": {"R", "G", "B", "mean"}`` (on the mesh), ``"albedo_r2":
+        {"R", "G", "B", "mean"}`` (only with ``truth_dir``) ``, "colour_cast": float,
+        "points": int (points kept), "images": int (images evaluated)``, and when the SfM
+        model has tracks ``"correspondence_index"`` and ``"held_out_index"`` (the same
+        index on the SfM tracks' observations, all and the held-out part, independent of
+        the mesh; see :mod:`seacolour.correspondence`) with ``"tracks"``; with
+        ``reference``, ``"structure_kept"``.
 
     Raises
     ------
@@ -704,6 +728,8 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
         albedo file, an image or map whose size does not match its camera, or no point seen
         by ``min_views`` images.
     """
+    # correspondence builds on this module's PointStats, hence imported here
+    from seacolour.correspondence import TrackSamples, structure_kept, track_inconsistency
     from seacolour.sfm.mesh import read_mesh
     from seacolour.sfm.model import read_model
     from seacolour.survey.contract import discover_survey
@@ -778,6 +804,11 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
     stats = PointStats.zeros(len(points))
     channel_sums = ChannelSums.zeros()
     albedo_sums = AlbedoSums.zeros()
+    tracks = _tracks_or_none(survey.sfm, seed)
+    track_samples = None if tracks is None else TrackSamples.zeros(tracks.n_points)
+    raw_files = None if reference is None else files_by_stem(Path(reference),
+                                                             IMAGE_SUFFIXES)[0]
+    kept_structure: list[float] = []
     for view in views:
         image = read_image(images[view.stem], options)
         shape = (view.camera.height, view.camera.width)
@@ -788,11 +819,20 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
         if ranges is not None:  # without a range map nothing can be shown visible
             accumulate_view(stats, points, view, image, ranges)
         channel_sums.add(image)
+        if track_samples is not None:
+            track_samples.add(tracks, tracks.in_image(view.name), image)
+        if raw_files is not None and view.stem in raw_files:
+            raw = read_image(raw_files[view.stem], reference_options)
+            if raw.shape == image.shape:
+                kept_structure.append(structure_kept(raw, image))
         if truth_dir is not None:
             albedo_sums.add(image, _read_albedo(albedo_files[view.stem], shape))
         step()
 
-    index, kept = inconsistency_index(stats, min_views)
+    try:
+        index, kept = inconsistency_index(stats, min_views)
+    except ValueError as exc:
+        raise SurveyError(f"{images_dir}: {exc}") from None
     if kept < 1:
         raise SurveyError(f"{images_dir}: no surface point was seen by at least {min_views} of "
                           f"the {len(views)} images (check the poses, range maps and overlap)")
@@ -802,4 +842,25 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
     result["colour_cast"] = colour_cast(channel_sums)
     result["points"] = kept
     result["images"] = len(views)
+    if track_samples is not None:
+        try:
+            every, n_tracks = track_inconsistency(track_samples, min_views=2)
+            held, _ = track_inconsistency(track_samples, min_views=2, mask=tracks.held_out)
+        except ValueError as exc:
+            raise SurveyError(f"{images_dir}: {exc}") from None
+        if n_tracks:
+            result["correspondence_index"] = every
+            result["held_out_index"] = held
+            result["tracks"] = n_tracks
+    if kept_structure:
+        result["structure_kept"] = float(np.median(kept_structure))
     return result
+
+
+def _tracks_or_none(folder: Path, seed: int):
+    from seacolour.correspondence import read_tracks
+
+    try:
+        return read_tracks(folder, seed=seed)
+    except SurveyError:
+        return None  # a model without tracks (points3D) is scored on the mesh only

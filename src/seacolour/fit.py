@@ -78,6 +78,32 @@ def check_target(target_mean: float, target_std: float) -> tuple[float, float]:
     return mean, std
 
 
+def natural_target(global_mean: np.ndarray, global_std: np.ndarray) -> tuple[float, float]:
+    """A target that keeps the survey's own brightness and contrast (the default).
+
+    The paper maps every channel to mean 0.5 and std 0.16 (linear). On a real survey that
+    lifts dark, low-contrast water to a bright haze: an affine map with a large offset.
+    This target is the survey's mean level over the channels, ``mu_y = mean_c(mu_c)``, with
+    its mean relative contrast, ``sigma_y = mu_y * mean_c(sigma_c / mu_c)``: grey world then
+    balances the colour while each channel's map ``m I + n`` stays close to a pure gain
+    (``n = 0`` for a channel whose contrast is the mean one), so the corrected images keep
+    the exposure and contrast they were taken with.
+
+    Examples
+    --------
+    >>> mean, std = natural_target(np.array([0.1, 0.2, 0.3]), np.array([0.05, 0.1, 0.15]))
+    >>> round(mean, 6), round(std, 6)
+    (0.2, 0.1)
+    """
+    mu = np.asarray(global_mean, dtype=np.float64)
+    sigma = np.asarray(global_std, dtype=np.float64)
+    mean = float(np.mean(mu))
+    if not (np.isfinite(mean) and mean > 0):
+        return 0.5, 0.16  # a black survey has no level of its own: the paper's target
+    ratio = float(np.mean(sigma / np.maximum(mu, STD_FLOOR)))
+    return mean, min(max(mean * ratio, STD_FLOOR), 0.5)
+
+
 def grey_world(stats: SurveyStats, target_mean: float = 0.5, target_std: float = 0.16
                ) -> tuple[np.ndarray, np.ndarray]:
     """Survey-wide grey-world gain and offset per channel (Eq. 13-14).

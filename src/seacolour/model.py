@@ -31,6 +31,7 @@ import numpy as np
 
 import seacolour
 from seacolour.correct import MODES, CorrectionParams
+from seacolour.exposure import ExposureFit
 from seacolour.fit import AttenuationFit
 from seacolour.multiview import MultiviewFit, Rig
 from seacolour.survey.io import write_bytes_atomic
@@ -96,6 +97,9 @@ def model_bytes(params: CorrectionParams, *, survey: dict | None = None) -> byte
         "multiview": _json_safe("multiview", mv_header),
         "samples": _json_safe("samples", params.samples),
         "survey": _json_safe("survey", params.survey if survey is None else survey),
+        "exposure": None if params.exposure is None else _json_safe(
+            "exposure", params.exposure.to_dict()),
+        "selection": _json_safe("selection", params.selection),
         "arrays": {name: {"shape": list(a.shape), "dtype": str(a.dtype)}
                    for name, a in arrays.items()},
     }
@@ -257,7 +261,10 @@ def _params_from(header: dict, arrays: dict[str, np.ndarray]) -> CorrectionParam
         height=height, width=width, global_mean=arrays["global_mean"],
         global_std=arrays["global_std"], pixel_mean=arrays["pixel_mean"],
         pixel_std=arrays["pixel_std"], fit=fit, multiview=multiview,
-        samples=dict(header.get("samples") or {}), survey=dict(header.get("survey") or {}))
+        samples=dict(header.get("samples") or {}), survey=dict(header.get("survey") or {}),
+        exposure=(None if header.get("exposure") is None
+                  else ExposureFit.from_dict(dict(header["exposure"]))),
+        selection=dict(header.get("selection") or {}))
 
 
 def model_summary(params: CorrectionParams) -> dict:
@@ -304,4 +311,8 @@ def model_summary(params: CorrectionParams) -> dict:
             summary["parameters"][name] = spread(getattr(fit, name), fitted)
     if params.multiview is not None:
         summary["multiview"] = params.multiview.summary()
+    if params.exposure is not None:
+        summary["exposure"] = {**params.exposure.to_dict(), "spread": params.exposure.spread}
+    if params.selection:
+        summary["selection"] = params.selection
     return summary

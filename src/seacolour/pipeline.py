@@ -29,15 +29,26 @@ import numpy as np
 from seacolour.correct import (
     MODES,
     PAPER_MODES,
+    RANGE_MODES,
     CorrectionParams,
     correct_image,
     correction_params,
 )
+from seacolour.correspondence import (
+    Tracks,
+    TrackSamples,
+    read_tracks,
+    sample_box,
+    structure_kept,
+    track_inconsistency,
+)
+from seacolour.exposure import ExposureFit, exposure_from_values, fit_exposure
 from seacolour.fit import check_target, fit_attenuation
 from seacolour.journal import Journal, file_digest, fingerprint
-from seacolour.model import MODEL_NAME, load_model, save_model
+from seacolour.model import MODEL_NAME, load_model, model_bytes, save_model
 from seacolour.progress import Progress
 from seacolour.scheduler import Scheduler, job_chunks
+from seacolour.selection import CandidateScore, choose_mode
 from seacolour.stats import SurveyStats, accumulate, merge, range_bin_edges
 from seacolour.survey import (
     ImageOptions,
@@ -49,13 +60,27 @@ from seacolour.survey import (
     load_item,
     read_range,
 )
-from seacolour.survey.io import IMAGE_FORMATS, image_size, range_size, read_image, write_image
+from seacolour.survey.io import (
+    ENCODINGS,
+    IMAGE_FORMATS,
+    image_encoding,
+    image_size,
+    range_size,
+    read_image,
+    write_image,
+)
 
 log = logging.getLogger(__name__)
 
 DEFAULT_GRID = 4
 DEFAULT_BINS = 32
 DEFAULT_SAMPLE = 200
+#: What ``fit`` and ``run`` accept as a mode: every correction mode, or ``auto``.
+FIT_MODES = ("auto", *MODES)
+#: Where per-image exposures come from (``auto``: EXIF if every image has it, else tracks).
+EXPOSURE_SOURCES = ("auto", "exif", "tracks", "off")
+MAX_SCORE_IMAGES = 60  # images corrected per candidate to score --mode auto
+MIN_IMAGES_PER_PIXEL = 100  # the per-pixel statistics' own assumption (paper: hundreds)
 _EDGE_SAMPLE = 24  # range maps read to choose the bin edges
 
 
@@ -96,8 +121,9 @@ def _check_size(item: SurveyItem, image: np.ndarray, size: tuple[int, int]) -> N
 
 
 def _load(item: SurveyItem, options: ImageOptions | None, size: tuple[int, int],
-          strict: bool) -> tuple[np.ndarray, np.ndarray | None] | str:
-    """The item's image and range map, or (not ``strict``) why a file of it cannot be read."""
+          strict: bool, gain: float = 1.0) -> tuple[np.ndarray, np.ndarray | None] | str:
+    """The item's image (divided by its exposure ``gain``) and range map, or (not
+    ``strict``) why a file of it cannot be read."""
     try:
         image, ranges = load_item(item, options)
     except UnreadableFileError as exc:
@@ -105,6 +131,8 @@ def _load(item: SurveyItem, options: ImageOptions | None, size: tuple[int, int],
             raise
         return str(exc)
     _check_size(item, image, size)
+    if gain != 1.0:
+        image = image / np.float32(gain)
     return image, ranges
 
 
@@ -133,10 +161,11 @@ class StatsPass:
 
 def _stats_job(items: Sequence[SurveyItem], size: tuple[int, int], edges: np.ndarray,
                grid: int, options: ImageOptions | None, strict: bool,
-               observer: Callable | None) -> StatsPass:
+               observer: Callable | None, exposure: ExposureFit | None) -> StatsPass:
     part = StatsPass(SurveyStats.empty(size[0], size[1], edges, grid=grid))
     for item in items:
-        loaded = _load(item, options, size, strict)
+        gain = 1.0 if exposure is None else exposure.gain(item.stem)
+        loaded = _load(item, options, size, strict, gain)
         if isinstance(loaded, str):
             part.skipped.append(loaded)
             continue
@@ -157,6 +186,7 @@ def survey_stats(items: Sequence[SurveyItem], *, bins: int = DEFAULT_BINS,
                  grid: int = DEFAULT_GRID, options: ImageOptions | None = None,
                  scheduler: Scheduler | str | None = None, workers: int | None = None,
                  strict: bool = False, observer: Callable | None = None,
+                 exposure: ExposureFit | None = None,
                  progress: Progress | None = None) -> StatsPass:
     """One streaming statistics pass over survey images (memory independent of their number).
 
@@ -186,6 +216,8 @@ def survey_stats(items: Sequence[SurveyItem], *, bins: int = DEFAULT_BINS,
         ``observer(stem, image, ranges)`` called on every image read (e.g. a
         :class:`~seacolour.multiview.SurfaceObserver`): what it returns is collected in
         ``observations``, so that a calibration needs no pass of its own.
+    exposure : ExposureFit, optional
+        Per-image exposure factors: each image is divided by its own before it is counted.
     progress : callable, optional
         ``progress(done, total)`` in images, as jobs finish.
 
@@ -222,7 +254,8 @@ def survey_stats(items: Sequence[SurveyItem], *, bins: int = DEFAULT_BINS,
     # A left fold: each partial holds full-size statistics (300 MB at 1360x1024), and the
     # fold keeps about one per worker alive whatever the number of images.
     result = scheduler.reduce(_stats_job, jobs, _merge_passes,
-                              shared=(size, edges, grid, options, bool(strict), observer),
+                              shared=(size, edges, grid, options, bool(strict), observer,
+                                      exposure),
                               weights=[len(job) for job in jobs], progress=progress,
                               split_every=None)
     if result.stats.n_images == 0:
@@ -236,14 +269,15 @@ def _check_new_file(path: Path, overwrite: bool) -> None:
         raise ValueError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
 
 
-def fit_survey(survey: str | os.PathLike, *, mode: str = "attenuation",
-               out: str | os.PathLike | None = None, target_mean: float = 0.5,
-               target_std: float = 0.16, bins: int = DEFAULT_BINS, grid: int = DEFAULT_GRID,
+def fit_survey(survey: str | os.PathLike, *, mode: str = "auto",
+               out: str | os.PathLike | None = None, target_mean: float | None = None,
+               target_std: float | None = None, bins: int = DEFAULT_BINS,
+               grid: int = DEFAULT_GRID,
                sample: int | None = DEFAULT_SAMPLE, seed: int = 0,
                options: ImageOptions | None = None,
                scheduler: Scheduler | str | None = None, workers: int | None = None,
                strict: bool = False, rig: str | os.PathLike | None = None,
-               robust: bool = False, overwrite: bool = False,
+               robust: bool = False, exposure: str = "auto", overwrite: bool = False,
                progress: Progress | None = None) -> Path:
     """Fit a survey's correction model and write it (the ``fit`` stage).
 
@@ -251,15 +285,21 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "attenuation",
     ----------
     survey : path-like
         Survey folder (the survey folder contract).
-    mode : {"greyworld", "pixel", "attenuation", "multiview"}
-        Per-channel grey-world (Eq. 8-14), per-pixel grey-world (Eq. 15-17), per-pixel
+    mode : {"auto", "none", "greyworld", "pixel", "attenuation", "multiview"}
+        ``auto`` (default) fits every applicable mode and keeps the one with the lowest
+        inconsistency on held-out SfM tracks that keeps image structure, or ``none`` when
+        no mode beats the raw images (:mod:`seacolour.selection`; the model records every
+        candidate's scores). Or one mode: exposure normalisation only (``none``),
+        per-channel grey-world (Eq. 8-14), per-pixel grey-world (Eq. 15-17), per-pixel
         and range (Eq. 18-22), or the physical model calibrated from cross-view
         correspondences (:mod:`seacolour.multiview`; needs ``sfm/`` and a mesh; the same
         single pass over the images gathers them).
     out : path-like, optional
         Model file; default ``SURVEY/seacolour/model.npz``.
-    target_mean, target_std : float
-        Desired mean and standard deviation of every channel (the paper's 0.5 and 0.16).
+    target_mean, target_std : float, optional
+        Desired mean and standard deviation of every channel; default: the survey's own
+        brightness and contrast (:func:`seacolour.fit.natural_target`). The paper's are 0.5
+        and 0.16.
     bins : int
         Range bins of the attenuation statistics.
     grid : int
@@ -285,6 +325,11 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "attenuation",
     robust : bool
         Mode ``attenuation``: the robust per-pixel fit (range-stratified, Huber-weighted;
         :func:`seacolour.fit.fit_attenuation`) for scenes that are not grey at every range.
+    exposure : {"auto", "exif", "tracks", "off"}
+        Per-image exposure normalisation (:mod:`seacolour.exposure`): from EXIF exposure
+        time, f-number and ISO when every image has them (``auto``, ``exif``), else fitted
+        to the SfM tracks' luminance (``auto``, ``tracks``; one extra read of the registered
+        images); ``off``: none.
     overwrite : bool
         Replace an existing model file.
     progress : callable, optional
@@ -299,37 +344,53 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "attenuation",
                         target_std=target_std, bins=bins, grid=grid, sample=sample, seed=seed,
                         options=options, scheduler=scheduler, workers=workers,
                         strict=strict, overwrite=overwrite, progress=progress, rig=rig,
-                        robust=robust)
+                        robust=robust, exposure=exposure)
     return path
 
 
 def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed, options,
-         scheduler, workers, strict, overwrite, progress, rig=None, robust=False
-         ) -> tuple[CorrectionParams, Path]:
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+         scheduler, workers, strict, overwrite, progress, rig=None, robust=False,
+         exposure="auto") -> tuple[CorrectionParams, Path]:
+    if mode not in FIT_MODES:
+        raise ValueError(f"mode must be one of {', '.join(FIT_MODES)}, got {mode!r}")
+    if exposure not in EXPOSURE_SOURCES:
+        raise ValueError(f"exposure must be one of {', '.join(EXPOSURE_SOURCES)}, "
+                         f"got {exposure!r}")
     if sample is not None:
         sample = _check_int("sample", sample, 1)
     found = discover_survey(survey)
     path = Path(out) if out is not None else found.work_dir / MODEL_NAME
     _check_new_file(path, overwrite)
-    check_target(target_mean, target_std)  # before the long pass, not after it
+    # before the long pass, not after it (None: the survey's own, known after it)
+    check_target(0.5 if target_mean is None else target_mean,
+                 0.16 if target_std is None else target_std)
     _warn_missing_ranges(found)
-    items = sample_items(found.items, sample, seed)
     scheduler = Scheduler.of(scheduler, workers)
-    observer = _surface_observer(found, seed) if mode == "multiview" else None
+    size = _image_size(found.items, options, strict)
+    tracks = _survey_tracks(found, seed, needed=mode == "auto" or exposure == "tracks")
+    gains = _exposure(found, tracks, exposure, options, size, scheduler, strict, progress)
+    items = sample_items(found.items, sample, seed)
+    has_ranges = bool(found.items) and len(found.without_range) < len(found.items)
+    not_applicable = _not_applicable(found, has_ranges, tracks) if mode == "auto" else {}
+    wants_mv = mode == "multiview" or (mode == "auto" and "multiview" not in not_applicable)
+    observer = _surface_observer(found, seed) if wants_mv else None
     rig = _rig(rig)
     gathered = survey_stats(items, bins=bins, grid=grid, options=options, scheduler=scheduler,
-                            strict=strict, observer=observer, progress=progress)
+                            strict=strict, observer=observer, exposure=gains,
+                            progress=progress)
     _warn_skipped(gathered.skipped, "fit")
     stats = gathered.stats
-    if mode in ("attenuation", "multiview") and not stats.bin_count.any():
+    if mode in RANGE_MODES and not stats.bin_count.any():
         raise SurveyError(f"{found.root / 'ranges'}: no known range (finite, > 0) in any "
                           f"range map; mode {mode!r} needs them (or use --mode pixel)")
+    if mode == "auto" and not stats.bin_count.any():
+        for name in RANGE_MODES:
+            not_applicable.setdefault(name, "no known range in any range map")
     # multiview models keep the paper's fit too, so that `run --compare` can show both
     fit = (fit_attenuation(stats, robust=robust,
                            mapper=lambda func, jobs: scheduler.map(func, jobs))
-           if mode in ("attenuation", "multiview") else None)
+           if mode in RANGE_MODES or (mode == "auto" and "attenuation" not in not_applicable)
+           else None)
     multiview = None
     if observer is not None:
         from seacolour.multiview import Observations, fit_multiview
@@ -338,7 +399,9 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
             multiview = fit_multiview(Observations.concat(gathered.observations),
                                       stats.height, stats.width, rig=rig)
         except ValueError as exc:
-            raise SurveyError(f"{found.root}: {exc}") from None
+            if mode != "auto":
+                raise SurveyError(f"{found.root}: {exc}") from None
+            not_applicable["multiview"] = f"calibration failed: {exc}"
     from seacolour.ranges import read_ranges_summary
 
     summary = read_ranges_summary(found.root)
@@ -346,11 +409,249 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
     units = "metres" if summary is None or summary.get("units") == "metres" else "model units"
     description = {"root": str(found.root.resolve()), "images": len(found.items),
                    "images_used": stats.n_images, "sample_seed": seed if sample else None,
-                   "range_units": units, "skipped": gathered.skipped}
-    params = correction_params(stats, mode, fit=fit, multiview=multiview,
+                   "range_units": units, "skipped": gathered.skipped,
+                   "assumptions": _assumptions(stats, gains, mode)}
+    for warning in description["assumptions"]:
+        log.warning("fit: %s", warning)
+    base = "attenuation" if mode == "auto" and fit is not None else (
+        "pixel" if mode == "auto" else mode)
+    params = correction_params(stats, base, fit=fit, multiview=multiview,
                                target_mean=target_mean, target_std=target_std,
-                               survey=description)
+                               survey=description, exposure=gains)
+    if mode == "auto":
+        params = _select_mode(found, params, tracks, not_applicable, options, size,
+                              scheduler, strict, seed, progress)
     return params, save_model(path, params)
+
+
+def _survey_tracks(found: Survey, seed: int, needed: bool) -> Tracks | None:
+    """The survey's SfM tracks with their held-out split, or None (warned if ``needed``)."""
+    if found.sfm is None:
+        if needed:
+            log.warning("%s has no sfm/ model: no correspondences to normalise exposure or "
+                        "to score the modes on (run `seacolour sfm` first)", found.root)
+        return None
+    try:
+        return read_tracks(found.sfm, seed=seed)
+    except SurveyError as exc:
+        if needed:
+            log.warning("no correspondences: %s", exc)
+        return None
+
+
+def _exposure(found: Survey, tracks: Tracks | None, source: str,
+              options: ImageOptions | None, size: tuple[int, int], scheduler: Scheduler,
+              strict: bool, progress: Progress | None) -> ExposureFit | None:
+    """Per-image exposures: recorded in EXIF, or fitted to the SfM tracks' luminance."""
+    if source == "off":
+        return None
+    if source in ("auto", "exif"):
+        recorded = exposure_from_values(
+            {item.stem: _recorded_exposure(item.image) for item in found.items})
+        if recorded is not None:
+            return recorded
+        if source == "exif":
+            raise SurveyError(f"{found.images_dir}: not every image records its exposure "
+                              "(EXIF ExposureTime, FNumber and ISO); use --exposure tracks")
+    if tracks is None:
+        if source == "tracks":
+            raise SurveyError(f"{found.root}: --exposure tracks needs the SfM model's tracks "
+                              "(sfm/ with points3D)")
+        return None
+    items = [item for item in found.items if item.image.name in tracks.names]
+    if len(items) < 2:
+        return None
+    jobs = [[items[i] for i in job] for job in job_chunks(len(items), least=4)]
+    parts = scheduler.map(_track_sample_job, jobs, shared=(tracks, options, size, strict),
+                          progress=None)
+    values, point, image, extra = [], [], [], []
+    stems = [item.stem for item in items]
+    for part in parts:
+        for stem, obs, sampled, covariates in part:
+            values.append(sampled)
+            point.append(tracks.point[obs])
+            image.append(np.full(len(obs), stems.index(stem), np.int64))
+            extra.append(covariates)
+    if not values:
+        return None
+    extra = np.concatenate(extra)
+    if not np.isfinite(extra[:, :2]).any():
+        extra = extra[:, 2:]  # no range maps: vignetting only
+    fitted = fit_exposure(np.concatenate(values), np.concatenate(point),
+                          np.concatenate(image), stems, covariates=extra)
+    if fitted.source == "none":
+        return None
+    log.info("exposure from %d correspondences: brightest/darkest frame %.2fx",
+             fitted.observations, fitted.spread)
+    return fitted
+
+
+def _recorded_exposure(path: Path) -> float | None:
+    from seacolour.survey.encoding import exposure_value, read_metadata
+
+    try:
+        return exposure_value(read_metadata(path))
+    except (OSError, ValueError):
+        return None
+
+
+def _track_sample_job(items: Sequence[SurveyItem], tracks: Tracks,
+                      options: ImageOptions | None, size: tuple[int, int], strict: bool
+                      ) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
+    """Raw box samples at the fit part of the tracks (the held-out part stays unseen), with
+    what else sets their brightness: log range, range, squared radius in the frame."""
+    out = []
+    for item in items:
+        loaded = _load(item, options, size, strict)
+        if isinstance(loaded, str):
+            continue
+        image, ranges = loaded
+        obs = tracks.in_image(item.image.name, "fit")
+        uv = tracks.uv[obs]
+        values, inside = sample_box(image, uv)
+        if ranges is None:
+            d = np.full(len(obs), np.nan)
+        else:
+            d = sample_box(ranges[..., None], uv)[0][:, 0]
+        centre = np.array([size[1], size[0]]) / 2.0
+        r2 = (((uv - centre) / centre.max()) ** 2).sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            covariates = np.column_stack([np.log(d), d, r2])
+        out.append((item.stem, obs[inside], values[inside], covariates[inside]))
+    return out
+
+
+def _not_applicable(found: Survey, has_ranges: bool, tracks: Tracks | None) -> dict[str, str]:
+    """Mode -> why ``--mode auto`` cannot try it on this survey."""
+    reasons = {}
+    if not has_ranges:
+        reasons["attenuation"] = "no range maps (ranges/)"
+    if found.sfm is None or found.mesh is None:
+        reasons["multiview"] = "needs the SfM model (sfm/) and a mesh (mesh.ply)"
+    elif not has_ranges:
+        reasons["multiview"] = "no range maps (ranges/)"
+    return reasons
+
+
+def _assumptions(stats: SurveyStats, exposure: ExposureFit | None, mode: str) -> list[str]:
+    """The paper's assumptions that this survey breaks, each with the number that shows it."""
+    out = []
+    per_pixel = int(np.median(stats.pixel_count)) if stats.pixel_count.size else 0
+    if per_pixel < MIN_IMAGES_PER_PIXEL and mode in ("auto", "pixel", "attenuation"):
+        out.append(f"only {per_pixel} images per pixel (the per-pixel statistics of Eq. 15-22 "
+                   f"assume hundreds; below {MIN_IMAGES_PER_PIXEL} they follow the scene, "
+                   "not the lighting)")
+    if stats.bin_count.any():
+        counts = stats.bin_count.reshape(-1, stats.bins).sum(axis=0)
+        edges = stats.edges
+        occupied = np.flatnonzero(counts > 0.01 * counts.sum())
+        if len(occupied):
+            lo, hi = edges[occupied[0]], edges[occupied[-1] + 1]
+            if hi < 1.25 * lo:
+                out.append(f"little range variation: 98% of the range samples lie between "
+                           f"{lo:.2f} and {hi:.2f} (Eq. 21 cannot separate attenuation from "
+                           "reflectance without it)")
+    if exposure is not None and exposure.spread > 1.2:
+        out.append(f"exposure varies {exposure.spread:.2f}x between frames "
+                   f"(from {exposure.source}); every frame is normalised by its own")
+    return out
+
+
+def _select_mode(found: Survey, params: CorrectionParams, tracks: Tracks | None,
+                 not_applicable: dict[str, str], options: ImageOptions | None,
+                 size: tuple[int, int], scheduler: Scheduler, strict: bool, seed: int,
+                 progress: Progress | None) -> CorrectionParams:
+    """``--mode auto``: score every applicable mode on held-out tracks, keep the best."""
+    modes = [m for m in MODES if m not in not_applicable]
+    if tracks is None:
+        chosen = "attenuation" if "attenuation" in modes else "pixel"
+        log.warning("--mode auto: no SfM tracks to score the modes on; using %r unverified",
+                    chosen)
+        return replace_selection(params.with_mode(chosen), {
+            "chosen": chosen, "scored": False, "not_applicable": not_applicable,
+            "why": "no SfM tracks (sfm/ with points3D) to score on"})
+    scored_items = [item for item in found.items
+                    if len(tracks.in_image(item.image.name, "held_out"))]
+    if len(scored_items) > MAX_SCORE_IMAGES:
+        pick = np.random.default_rng(seed).choice(len(scored_items), MAX_SCORE_IMAGES,
+                                                  replace=False)
+        scored_items = [scored_items[i] for i in sorted(pick)]
+    candidates = {m: params.with_mode(m) for m in modes}
+    cameras = _cameras(found) if "multiview" in candidates else {}
+    rays = {camera: camera.pixel_rays().astype(np.float32)
+            for camera in set(cameras.values())}
+    jobs = [(item, cameras.get(item.stem)) for item in scored_items]
+    results = scheduler.map(_score_job, jobs,
+                            shared=(tracks, candidates, options, size, strict, rays),
+                            progress=progress)
+    samples = {name: TrackSamples.zeros(tracks.n_points) for name in ("raw", *candidates)}
+    structure: dict[str, list[float]] = {name: [] for name in candidates}
+    for result in results:
+        if result is None:
+            continue
+        points, values, kept = result
+        for name, sampled in values.items():
+            samples[name].stats.add(points, sampled)
+        for name, value in kept.items():
+            structure[name].append(value)
+    scores = {name: _score(samples[name], tracks, structure.get(name))
+              for name in ("raw", *candidates)}
+    raw = scores.pop("raw")
+    selection = choose_mode(raw, scores)
+    record = {"chosen": selection.chosen, "scored": True, "beats_raw": selection.beats_raw,
+              "raw": raw.to_dict(), "candidates": {k: v.to_dict() for k, v in scores.items()},
+              "not_chosen": selection.reasons, "not_applicable": not_applicable,
+              "images_scored": len(scored_items), "held_out_tracks": int(tracks.held_out.sum())}
+    if not selection.beats_raw:
+        log.warning("no mode beats the raw images on held-out correspondences (raw %.4f, "
+                    "best %s); keeping exposure normalisation only ('none')",
+                    raw.held_out["mean"] if raw.held_out else float("nan"),
+                    ", ".join(f"{k} {v.held_out['mean']:.4f}" for k, v in scores.items()
+                              if v.held_out) or "none scored")
+    else:
+        log.info("--mode auto chose %r", selection.chosen)
+    return replace_selection(params.with_mode(selection.chosen), record)
+
+
+def replace_selection(params: CorrectionParams, selection: dict) -> CorrectionParams:
+    """``params`` with its ``selection`` record replaced."""
+    import dataclasses
+
+    return dataclasses.replace(params, selection=selection)
+
+
+def _score(samples: TrackSamples, tracks: Tracks, structure: list[float] | None
+           ) -> CandidateScore:
+    kept = float(np.median(structure)) if structure else 1.0
+    try:
+        index, _ = track_inconsistency(samples, mask=tracks.held_out)
+    except ValueError as exc:
+        return CandidateScore(None, kept, str(exc))
+    if not np.isfinite(index["mean"]):
+        return CandidateScore(None, kept, "no held-out track seen twice")
+    return CandidateScore(index, kept)
+
+
+def _score_job(job: tuple, tracks: Tracks, candidates: dict[str, CorrectionParams],
+               options: ImageOptions | None, size: tuple[int, int], strict: bool,
+               rays: dict) -> tuple | None:
+    """One image: raw and every candidate's correction sampled at its held-out tracks."""
+    item, camera = job
+    loaded = _load(item, options, size, strict)
+    if isinstance(loaded, str):
+        return None
+    image, ranges = loaded
+    obs = tracks.in_image(item.image.name, "held_out")
+    uv = tracks.uv[obs]
+    raw, inside = sample_box(image, uv)
+    values = {"raw": raw[inside]}
+    kept = {}
+    for name, params in candidates.items():
+        corrected = correct_image(image, ranges, params, rays=rays.get(camera),
+                                  gain=params.gain(item.stem))
+        values[name] = sample_box(corrected, uv)[0][inside]
+        kept[name] = structure_kept(image, corrected)
+    return tracks.point[obs[inside]], values, kept
 
 
 def _rig(rig):
@@ -391,7 +692,8 @@ JOURNAL = ".seacolour-correct.json"
 
 
 def correct_survey(survey: str | os.PathLike, model: str | os.PathLike | CorrectionParams,
-                   out_dir: str | os.PathLike, *, fmt: str = "png16",
+                   out_dir: str | os.PathLike, *, fmt: str = "auto",
+                   output_encoding: str = "auto",
                    overwrite: bool = False, options: ImageOptions | None = None,
                    scheduler: Scheduler | str | None = None, workers: int | None = None,
                    strict: bool = False, progress: Progress | None = None) -> CorrectResult:
@@ -413,8 +715,13 @@ def correct_survey(survey: str | os.PathLike, model: str | os.PathLike | Correct
         A model file from :func:`fit_survey`, or the parameters themselves.
     out_dir : path-like
         Folder for ``<stem>.png|.tif|.jpg``; never the survey's ``images/``.
-    fmt : {"png16", "tif16", "jpg8"}
-        Output format.
+    fmt : {"auto", "png16", "tif16", "jpg8"}
+        Output format; ``auto``: the input's container (JPEG in, JPEG out; TIFF in, 16-bit
+        TIFF out; PNG in, 16-bit PNG out).
+    output_encoding : {"auto", "srgb", "linear"}
+        How the outputs encode their values; ``auto``: as the inputs do (8-bit JPEG outputs
+        are always sRGB: eight bits cannot hold linear values without banding). The inputs'
+        EXIF, XMP and ICC profile are copied to JPEG and PNG outputs.
     overwrite : bool
         Redo and replace every output.
     options : ImageOptions, optional
@@ -433,11 +740,12 @@ def correct_survey(survey: str | os.PathLike, model: str | os.PathLike | Correct
     CorrectResult
         The corrected images in survey order, and the skipped ones.
     """
-    if fmt not in IMAGE_FORMATS:
-        raise ValueError(f"fmt must be one of {', '.join(IMAGE_FORMATS)}, got {fmt!r}")
+    _check_format(fmt, output_encoding)
     scheduler = Scheduler.of(scheduler, workers)
     found = discover_survey(survey)
     out = _output_dir(found, out_dir)
+    fmt = _output_format(found, fmt)
+    encoding = _output_encoding(found, fmt, output_encoding, options)
     suffix = IMAGE_FORMATS[fmt][0]
     targets = [out / f"{item.stem}{suffix}" for item in found.items]
     size = _image_size(found.items, options, strict)
@@ -451,7 +759,7 @@ def correct_survey(survey: str | os.PathLike, model: str | os.PathLike | Correct
         params = load_model(model, expect_size=size)
         digest = file_digest(model)
     _preflight(found.items, size)
-    job = fingerprint({"stage": "correct", "model": digest, "fmt": fmt,
+    job = fingerprint({"stage": "correct", "model": digest, "fmt": fmt, "encoding": encoding,
                        "options": repr(options), "survey": str(found.root.resolve()),
                        "images": [item.image.name for item in found.items]})
     journal = Journal.begin(out / JOURNAL, job, targets,
@@ -471,7 +779,7 @@ def correct_survey(survey: str | os.PathLike, model: str | os.PathLike | Correct
             progress(done + n, len(targets))
 
     messages = scheduler.map(_correct_job, todo,
-                             shared=(params, size, fmt, options, strict, rays),
+                             shared=(params, size, fmt, encoding, options, strict, rays),
                              progress=report)
     skipped = [m for m in messages if m is not None]
     _warn_skipped(skipped, "correct")
@@ -509,13 +817,50 @@ def _preflight(items: Sequence[SurveyItem], size: tuple[int, int]) -> None:
 
 
 def _correct_job(job: tuple, params: CorrectionParams, size: tuple[int, int], fmt: str,
-                 options: ImageOptions | None, strict: bool, rays: dict) -> str | None:
+                 encoding: str, options: ImageOptions | None, strict: bool,
+                 rays: dict) -> str | None:
     item, target, camera = job
     loaded = _load(item, options, size, strict)
     if isinstance(loaded, str):
         return loaded
-    write_image(target, correct_image(*loaded, params, rays=rays.get(camera)), fmt)
+    corrected = correct_image(*loaded, params, rays=rays.get(camera),
+                              gain=params.gain(item.stem))
+    write_image(target, corrected, fmt, encoding=encoding,
+                metadata=item.image if fmt in ("jpg8", "png16") else None)
     return None
+
+
+OUTPUT_FORMATS = ("auto", *IMAGE_FORMATS)
+OUTPUT_ENCODINGS = ("auto", *ENCODINGS)
+
+
+def _check_format(fmt: str, encoding: str) -> None:
+    if fmt not in OUTPUT_FORMATS:
+        raise ValueError(f"fmt must be one of {', '.join(OUTPUT_FORMATS)}, got {fmt!r}")
+    if encoding not in OUTPUT_ENCODINGS:
+        raise ValueError(f"output_encoding must be one of {', '.join(OUTPUT_ENCODINGS)}, "
+                         f"got {encoding!r}")
+
+
+def _output_format(found: Survey, fmt: str) -> str:
+    """``fmt``, or for ``auto`` the container of the survey's images."""
+    if fmt != "auto":
+        return fmt
+    suffix = found.items[0].image.suffix.lower()
+    return {".jpg": "jpg8", ".jpeg": "jpg8", ".tif": "tif16", ".tiff": "tif16"}.get(
+        suffix, "png16")
+
+
+def _output_encoding(found: Survey, fmt: str, encoding: str,
+                     options: ImageOptions | None) -> str:
+    """``encoding``, or for ``auto`` the inputs' (sRGB for 8-bit JPEG outputs)."""
+    if encoding != "auto":
+        return encoding
+    if fmt == "jpg8":
+        return "srgb"
+    if options is not None and options.srgb is not None:
+        return "srgb" if options.srgb else "linear"
+    return image_encoding(found.items[0].image)
 
 
 def _cameras(found: Survey) -> dict:
@@ -529,17 +874,10 @@ def _cameras(found: Survey) -> dict:
 
 
 def _params_digest(params: CorrectionParams) -> str:
+    """Digest of everything a correction depends on: the model file's bytes."""
     import hashlib
 
-    digest = hashlib.sha256(repr((params.mode, params.target_mean, params.target_std,
-                                  params.height, params.width)).encode())
-    arrays = [params.global_mean, params.global_std, params.pixel_mean, params.pixel_std]
-    if params.fit is not None:
-        fit = params.fit
-        arrays += [fit.edges, fit.a_star, fit.b, fit.c, fit.sigma_r, fit.reason]
-    for array in arrays:
-        digest.update(np.ascontiguousarray(array).tobytes())
-    return digest.hexdigest()
+    return hashlib.sha256(model_bytes(params)).hexdigest()
 
 
 @dataclass
@@ -587,8 +925,9 @@ class RunResult:
 
 
 def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
-               mode: str = "attenuation", compare: bool = False, fmt: str = "png16",
-               target_mean: float = 0.5, target_std: float = 0.16,
+               mode: str = "auto", compare: bool = False, fmt: str = "auto",
+               output_encoding: str = "auto",
+               target_mean: float | None = None, target_std: float | None = None,
                bins: int = DEFAULT_BINS, grid: int = DEFAULT_GRID,
                sample: int | None = DEFAULT_SAMPLE, seed: int = 0,
                truth: str | os.PathLike | None = None, evaluate: bool = True,
@@ -596,7 +935,7 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
                options: ImageOptions | None = None,
                scheduler: Scheduler | str | None = None, workers: int | None = None,
                strict: bool = False, rig: str | os.PathLike | None = None,
-               robust: bool = False, overwrite: bool = False,
+               robust: bool = False, exposure: str = "auto", overwrite: bool = False,
                progress: Callable[[str], Progress] | None = None) -> RunResult:
     """Fit, correct, evaluate and report on a survey in one go (the ``run`` stage).
 
@@ -618,38 +957,42 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
     def bar(stage: str) -> Progress | None:
         return progress(stage) if progress is not None else None
 
-    if fmt not in IMAGE_FORMATS:
-        raise ValueError(f"fmt must be one of {', '.join(IMAGE_FORMATS)}, got {fmt!r}")
+    _check_format(fmt, output_encoding)
+    if mode not in FIT_MODES:
+        raise ValueError(f"mode must be one of {', '.join(FIT_MODES)}, got {mode!r}")
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise ValueError(f"{out} exists and is not empty; pass overwrite=True (--overwrite)")
     found = discover_survey(survey)
     _output_dir(found, out / "images")
     # One statistics pass serves every mode compared: the attenuation fit (and the
-    # multiview calibration) include what the simpler modes need.
-    fit_mode = mode if mode == "multiview" or not compare else "attenuation"
+    # multiview calibration) include what the simpler modes need; auto fits them all.
+    fit_mode = mode if mode in ("auto", "multiview") or not compare else "attenuation"
     params, model_path = _fit(survey, mode=fit_mode, out=out / MODEL_NAME,
                               target_mean=target_mean, target_std=target_std, bins=bins,
                               grid=grid, sample=sample, seed=seed, options=options,
                               scheduler=scheduler, workers=workers, strict=strict,
-                              overwrite=True, progress=bar("fit"), rig=rig, robust=robust)
-    # --compare: the paper's three modes, and multiview when it is the run's mode
-    modes = [m for m in MODES if m == mode or (compare and m in PAPER_MODES)]
+                              overwrite=True, progress=bar("fit"), rig=rig, robust=robust,
+                              exposure=exposure)
+    chosen = params.mode if mode == "auto" else mode
+    # --compare: the paper's three modes beside the run's own
+    modes = [m for m in MODES if m == chosen or (compare and m in PAPER_MODES)]
     folders: dict[str, Path] = {}
     for name in modes:
-        folder = out / "images" if name == mode else out / "compare" / name
-        these = params if name == params.mode else _with_mode(params, name)
-        corrected = correct_survey(survey, these, folder, fmt=fmt, overwrite=True,
-                                   options=options, scheduler=scheduler, workers=workers,
-                                   strict=strict, progress=bar(f"correct {name}"))
-        if name == mode:
+        folder = out / "images" if name == chosen else out / "compare" / name
+        corrected = correct_survey(survey, params.with_mode(name), folder, fmt=fmt,
+                                   output_encoding=output_encoding, overwrite=True,
+                                   options=options, scheduler=scheduler,
+                                   workers=workers, strict=strict,
+                                   progress=bar(f"correct {name}"))
+        if name == chosen:
             skipped = corrected.skipped
         folders[name] = folder
-    if params.mode != mode:  # the model file holds the mode asked for
-        params = _with_mode(params, mode)
+    if params.mode != chosen:  # the model file holds the mode asked for
+        params = params.with_mode(chosen)
         save_model(model_path, params)
-    result = RunResult(out, model_path, folders[mode],
-                       compared={k: v for k, v in folders.items() if k != mode},
+    result = RunResult(out, model_path, folders[chosen],
+                       compared={k: v for k, v in folders.items() if k != chosen},
                        skipped=skipped)
     if not evaluate:
         return result
@@ -660,11 +1003,13 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
     for name, folder in sets.items():
         result.metrics[name] = evaluate_survey(
             found.root, folder, truth, seed=seed,
-            options=options if name == "raw" else None, progress=bar(f"evaluate {name}"))
+            options=options if name == "raw" else None, progress=bar(f"evaluate {name}"),
+            reference=None if name == "raw" else found.images_dir,
+            reference_options=options)
     result.metrics_file = write_bytes_atomic(
         out / "metrics.json", (_json(result.metrics) + "\n").encode())
     if report:
-        _report(result, found, folders, mode, options, Scheduler.of(scheduler, workers),
+        _report(result, found, folders, chosen, options, Scheduler.of(scheduler, workers),
                 strict, command, bar)
     return result
 
@@ -696,18 +1041,6 @@ def _report(result: RunResult, found: Survey, folders: dict[str, Path], mode: st
                                         progress=bar("texture"))
     result.report = write_report(out, out / "report", survey=found.root, command=command,
                                  overwrite=True, options=options)
-
-
-def _with_mode(params: CorrectionParams, mode: str) -> CorrectionParams:
-    """The same statistics and fit, applied with another correction mode."""
-    return CorrectionParams(
-        mode=mode, target_mean=params.target_mean, target_std=params.target_std,
-        height=params.height, width=params.width, global_mean=params.global_mean,
-        global_std=params.global_std, pixel_mean=params.pixel_mean,
-        pixel_std=params.pixel_std,
-        fit=params.fit if mode in ("attenuation", "multiview") else None,
-        multiview=params.multiview if mode == "multiview" else None,
-        samples=params.samples, survey=params.survey)
 
 
 def _json(value: object) -> str:

@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from seacolour.correct import CorrectionParams
+from seacolour.exposure import ExposureFit
 from seacolour.fit import REASONS, STD_FLOOR
 from seacolour.model import load_model
 from seacolour.progress import Progress, track
@@ -744,6 +745,29 @@ def _render_illumination(params: CorrectionParams, path: Path) -> Path:
     return _save(fig, path)
 
 
+def draw_exposure(exposure: ExposureFit) -> Figure:
+    """The per-image exposure factors found (:mod:`seacolour.exposure`), as a Figure.
+
+    One point per image in survey order (relative exposure, geometric mean 1), log scale.
+    """
+    stems = list(exposure.gains)
+    gains = np.array([exposure.gains[s] for s in stems])
+    fig = _figure(2 * _MAP_WIDTH, 3.0)
+    ax = fig.subplots()
+    ax.plot(np.arange(len(gains)), gains, "o-", ms=3, lw=1)
+    ax.set_yscale("log")
+    ax.axhline(1.0, color="0.6", lw=0.8)
+    ax.set_xlabel("image (survey order)", fontsize=8)
+    ax.set_ylabel("relative exposure", fontsize=8)
+    ax.set_title(f"Exposure per image (from {exposure.source}): brightest/darkest "
+                 f"{exposure.spread:.2f}x; every image is divided by its own", fontsize=9)
+    return fig
+
+
+def _render_exposure(params: CorrectionParams, path: Path) -> Path:
+    return _save(draw_exposure(params.exposure), path)
+
+
 # --------------------------------------------------------------------------- example images
 
 def default_stems(survey: str | os.PathLike | Survey, n: int = _N_STEMS) -> list[str]:
@@ -1002,6 +1026,8 @@ def make_plots(survey: str | os.PathLike | Survey,
     params = _as_model(model)
     if params.multiview is not None:
         targets["illumination"] = _check_out(out / "illumination.png", overwrite)
+    if params.exposure is not None and params.exposure.gains:
+        targets["exposure"] = _check_out(out / "exposure.png", overwrite)
     pixels = default_pixels(params.width, params.height) if pixels is None else pixels
     _check_pixels(pixels, params.width, params.height)
     sets = _check_sets({RAW_SET: found.images_dir} if image_sets is None else image_sets)
@@ -1029,4 +1055,6 @@ def make_plots(survey: str | os.PathLike | Survey,
     step(done + 3)
     if params.multiview is not None:
         written["illumination"] = _render_illumination(params, targets["illumination"])
+    if "exposure" in targets:
+        written["exposure"] = _render_exposure(params, targets["exposure"])
     return written

@@ -40,6 +40,8 @@ from seacolour.survey.io import (
     IMAGE_SUFFIXES,
     ImageOptions,
     SurveyError,
+    image_encoding,
+    linear_to_srgb,
     read_image,
     write_bytes_atomic,
 )
@@ -58,9 +60,12 @@ KNOWN_PLOTS = {
                       "cell and the fallback reasons.",
     "before_after": "Example images before and after correction.",
     "histograms": "Per-channel intensity histograms of the raw and corrected images.",
+    "exposure": "The exposure found per image (EXIF or SfM correspondences); every image is "
+                "divided by its own before any correction.",
 }
 SET_LABELS = {
     "raw": "raw images",
+    "none": "exposure normalisation only",
     "greyworld": "per-channel grey world (Eq. 8-14)",
     "pixel": "per-pixel grey world (Eq. 15-17)",
     "attenuation": "per pixel and range (Eq. 18-22)",
@@ -175,6 +180,8 @@ _METRIC_COLUMNS = (  # (group key, channel or None, "low"/"high"/None is better,
     [("inconsistency_index", ch, "low", 3) for ch in (*CHANNELS, "mean")]
     + [("albedo_r2", ch, "high", 3) for ch in (*CHANNELS, "mean")]
     + [("colour_cast", None, "low", 4), ("points", None, None, 0), ("images", None, None, 0)]
+    + [("correspondence_index", "mean", "low", 3), ("held_out_index", "mean", "low", 3),
+       ("structure_kept", None, "high", 3)]
 )
 
 
@@ -189,7 +196,10 @@ def _metric(entry: dict, key: str, channel: str | None) -> float | int | None:
 
 def _metrics_table(metrics: dict[str, dict], metrics_path: Path) -> str:
     has_r2 = any(isinstance(m.get("albedo_r2"), dict) for m in metrics.values())
-    columns = [c for c in _METRIC_COLUMNS if has_r2 or c[0] != "albedo_r2"]
+    has_tracks = any(isinstance(m.get("held_out_index"), dict) for m in metrics.values())
+    columns = [c for c in _METRIC_COLUMNS if (has_r2 or c[0] != "albedo_r2")
+               and (has_tracks or c[0] not in ("correspondence_index", "held_out_index",
+                                                "structure_kept"))]
     best: dict[int, float] = {}
     for j, (key, channel, better, _) in enumerate(columns):
         values = [v for m in metrics.values() if (v := _metric(m, key, channel)) is not None]
@@ -201,7 +211,12 @@ def _metrics_table(metrics: dict[str, dict], metrics_path: Path) -> str:
         head1.append('<th colspan="4">albedo R² ↑</th>')
     head1 += ['<th rowspan="2">colour cast ↓</th>', '<th rowspan="2">points</th>',
               '<th rowspan="2">images</th>']
+    if has_tracks:
+        head1 += ['<th colspan="2">on SfM tracks ↓</th>',
+                  '<th rowspan="2">structure kept ↑</th>']
     head2 = [f"<th>{ch}</th>" for ch in (*CHANNELS, "mean")] * (2 if has_r2 else 1)
+    if has_tracks:
+        head2 += ["<th>all</th>", "<th>held-out</th>"]
     rows = []
     for name, entry in metrics.items():
         label = SET_LABELS.get(name, "")
@@ -217,9 +232,16 @@ def _metrics_table(metrics: dict[str, dict], metrics_path: Path) -> str:
              f'</tr>\n<tr>{"".join(head2)}</tr>\n</thead>\n<tbody>\n' + "\n".join(rows)
              + "\n</tbody>\n</table></div>")
     legend = ('<p class="legend"><span class="swatch"></span>best value of each column. '
-              "Inconsistency index: within-point variance of the intensities different images "
-              "record for the same surface point over their total variance (lower is more "
-              "consistent). Albedo R²: how much of the true albedo the images explain "
+              "Inconsistency index (on the mesh): within-point variance of the intensities "
+              "different images record for the same surface point of our reconstructed mesh "
+              "over their total variance (lower is more consistent); where the mesh is wrong "
+              "it compares pixels that do not see the same surface. On SfM tracks: the same "
+              "index on the feature matches that SfM found and verified on the raw images "
+              "(no mesh involved), for all tracks and for the held-out half that no fit saw "
+              "(what <code>--mode auto</code> decides on). Structure kept: median "
+              "correlation of high-passed log luminance between corrected and raw images "
+              "(1 = fine structure unchanged; a haze, speckle or flattened image lowers it). "
+              "Albedo R²: how much of the true albedo the images explain "
               "(simulated surveys only; higher is better). Colour cast: spread of the channel "
               "means over their mean (lower is more neutral).</p>")
     raw = (f"<details><summary>{_e(metrics_path.name)}</summary>"
@@ -368,6 +390,48 @@ def _spread(value: object, counts: bool = False) -> str:
     return fmt(value)
 
 
+def _selection(summary: dict) -> str:
+    """The mode --mode auto chose, every candidate's scores, the assumptions not met."""
+    parts = []
+    sel = summary.get("selection")
+    if isinstance(sel, dict) and sel.get("scored"):
+        raw = sel["raw"]["held_out"]["mean"]
+        warn = "" if sel.get("beats_raw") else (
+            '<p class="warning"><strong>No mode beats the raw images</strong> on held-out '
+            "correspondences: the result is exposure normalisation only.</p>")
+        rows = []
+        for mode, score in sel["candidates"].items():
+            held = score.get("held_out")
+            why = sel.get("not_chosen", {}).get(mode, "chosen")
+            rows.append(f'<tr data-mode="{_e(mode)}"><td><code>{_e(mode)}</code></td>'
+                        f'<td>{_fmt(held["mean"] if held else None, 4)}</td>'
+                        f'<td>{_fmt(score.get("structure"))}</td><td>{_e(why)}</td></tr>')
+        for mode, why in (sel.get("not_applicable") or {}).items():
+            rows.append(f'<tr data-mode="{_e(mode)}"><td><code>{_e(mode)}</code></td>'
+                        f"<td>-</td><td>-</td><td>not applicable: {_e(why)}</td></tr>")
+        parts.append(
+            f'<h3>Mode chosen: <code>{_e(sel["chosen"])}</code></h3>' + warn
+            + f'<p class="caption"><code>--mode auto</code> fitted every applicable mode and '
+            f"scored each on {_fmt(sel.get('held_out_tracks'))} held-out SfM tracks in "
+            f"{_fmt(sel.get('images_scored'))} images (raw images: {_fmt(raw, 4)}).</p>"
+            '<div class="table-scroll"><table class="selection"><thead><tr><th>mode</th>'
+            "<th>held-out inconsistency ↓</th><th>structure kept ↑</th><th>decision</th>"
+            "</tr></thead><tbody>" + "".join(rows) + "</tbody></table></div>")
+    elif isinstance(sel, dict) and sel:
+        parts.append(f'<h3>Mode chosen: <code>{_e(sel.get("chosen"))}</code></h3>'
+                     f'<p class="warning">Unverified: {_e(sel.get("why"))}.</p>')
+    exposure = summary.get("exposure")
+    if isinstance(exposure, dict):
+        parts.append(f'<p class="caption">Exposure ({_e(exposure.get("source"))}): '
+                     f'{_fmt(len(exposure.get("gains") or {}), 0)} images, brightest/darkest '
+                     f'{_fmt(exposure.get("spread"))}×; see the exposure plot.</p>')
+    notes = (summary.get("survey") or {}).get("assumptions") or []
+    if notes:
+        parts.append('<h3>Assumptions not met</h3><ul class="assumptions">'
+                     + "".join(f"<li>{_e(n)}</li>" for n in notes) + "</ul>")
+    return "".join(parts)
+
+
 def _fit_diagnostics(summary: dict, model_path: Path) -> str:
     size = summary.get("image_size", {})
     target = summary.get("target", {})
@@ -401,6 +465,7 @@ def _fit_diagnostics(summary: dict, model_path: Path) -> str:
                "correct": read_skipped(model_path.parent / "images" / JOURNAL)}
     skipped_rows = "\n".join(f'<li><b>{_e(stage)}</b>: {_e(message)}</li>'
                               for stage, messages in skipped.items() for message in messages)
+    parts.append(_selection(summary))
     mv = summary.get("multiview")
     if isinstance(mv, dict):
         units = "1/m" if survey.get("range_units", "metres") == "metres" else "1/model unit"
@@ -469,11 +534,11 @@ def _to_8bit(rgb: np.ndarray) -> np.ndarray:
     return np.rint(np.clip(np.nan_to_num(rgb), 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
-def _jpeg(rgb8: np.ndarray) -> bytes:
+def _jpeg(rgb8: np.ndarray, full: bool = False) -> bytes:
     import cv2
 
     height, width = rgb8.shape[:2]
-    if width > DISPLAY_WIDTH:
+    if width > DISPLAY_WIDTH and not full:
         size = (DISPLAY_WIDTH, max(1, round(height * DISPLAY_WIDTH / width)))
         rgb8 = cv2.resize(rgb8, size, interpolation=cv2.INTER_AREA)
     ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb8[..., ::-1]),
@@ -510,13 +575,18 @@ def _examples(run_dir: Path, survey_root: Path | None, why: str, mode: str, n: i
         pairs.append((stem, raw, fixed))
     if not pairs:
         return "".join(_note(text) for text in notes)
-    # One common factor for all raw examples keeps their colour cast and relative brightness.
-    scale = float(np.percentile(np.concatenate([r.ravel() for _, r, _ in pairs]), 99.5)) or 1.0
+    # Linear raw images are dark: one common factor for all raw examples keeps their colour
+    # cast and relative brightness. sRGB-encoded ones are shown as they were taken.
+    srgb = image_encoding(raw_files[pairs[0][0]]) == "srgb" if options is None \
+        or options.srgb is None else bool(options.srgb)
+    scale = 1.0 if srgb else float(
+        np.percentile(np.concatenate([r.ravel() for _, r, _ in pairs]), 99.5)) or 1.0
     figures = []
     for stem, raw, fixed in pairs:
         before, after = f"assets/examples/{stem}_raw.jpg", f"assets/examples/{stem}_{mode}.jpg"
-        page.assets[before] = _jpeg(_to_8bit(raw / scale))
-        page.assets[after] = _jpeg(_to_8bit(fixed))
+        # Shown as the files would be: sRGB, at full resolution (the page scales them).
+        page.assets[before] = _jpeg(_to_8bit(linear_to_srgb(raw / scale)), full=True)
+        page.assets[after] = _jpeg(_to_8bit(linear_to_srgb(fixed)), full=True)
         height, width = raw.shape[:2]
         figures.append(
             f'<figure class="compare" data-stem="{_e(stem)}">'
@@ -531,10 +601,13 @@ def _examples(run_dir: Path, survey_root: Path | None, why: str, mode: str, n: i
             f'aria-label="split between raw and corrected, {_e(stem)}">'
             f"<figcaption><code>{_e(stem)}</code>: raw (left of the split) and corrected "
             f"(right); drag the slider to move the split.</figcaption></figure>")
-    lead = ('<p class="lead">Raw images are linear and dark: all of them are scaled by one '
-            f"common factor (×{1 / scale:.2f}, the 99.5th percentile of the raw pixels shown "
-            "maps to white), so their colour cast and relative brightness are kept. Corrected "
-            f"images (<code>{_e(mode)}</code>) are shown as written.</p>")
+    lead = ('<p class="lead">Raw and corrected images side by side at full resolution, '
+            "sRGB-encoded for display. "
+            + ("Raw images are shown as taken. " if srgb else
+               "Raw images are linear and dark: all of them are scaled by one common factor "
+               f"(×{1 / scale:.2f}, the 99.5th percentile of the raw pixels shown maps to "
+               "white), so their colour cast and relative brightness are kept. ")
+            + f"Corrected images (<code>{_e(mode)}</code>) are shown as written.</p>")
     return (lead + "".join(_note(text) for text in notes) + '\n<div class="compare-grid">\n'
             + "\n".join(figures) + "\n</div>")
 

@@ -12,8 +12,8 @@ Images are returned as ``float32`` arrays of shape ``(H, W, 3)`` in RGB order wi
 * float TIFFs are taken as they are and must already lie in [0, 1];
 * single-channel files are Bayer mosaics and need ``bayer`` (RGGB, BGGR, GRBG or GBRG); they
   are demosaiced on the integer data, then normalised;
-* values are linear sensor values unless ``srgb=True``, in which case the sRGB transfer
-  function is inverted after normalisation.
+* the sRGB transfer function is inverted after normalisation for sRGB-encoded files:
+  ``srgb=True``, or by default when the file says so or is 8-bit (:func:`image_encoding`).
 
 Range maps are returned as ``float32`` arrays of shape ``(H, W)`` in metres (or model units):
 the Euclidean distance from the camera centre to the surface point each pixel sees. Zero, NaN
@@ -37,6 +37,7 @@ IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
 RANGE_SUFFIXES = (".tif", ".tiff", ".npy", ".exr")
 IMAGE_FORMATS = {"png16": (".png",), "tif16": (".tif", ".tiff"), "jpg8": (".jpg", ".jpeg")}
 BAYER_PATTERNS = ("RGGB", "BGGR", "GRBG", "GBRG")
+ENCODINGS = ("linear", "srgb")
 
 
 class SurveyError(ValueError):
@@ -61,13 +62,14 @@ class ImageOptions:
         Significant bits of 16-bit data (9..16); ``None`` means the container's own depth.
     bayer : str or None
         Bayer pattern of single-channel raw images: one of RGGB, BGGR, GRBG, GBRG.
-    srgb : bool
-        The files are sRGB-encoded; linearise them on read.
+    srgb : bool or None
+        True: the files are sRGB-encoded, linearise them on read; False: they hold linear
+        values. None (default): detected per file (:func:`image_encoding`).
     """
 
     bit_depth: int | None = None
     bayer: str | None = None
-    srgb: bool = False
+    srgb: bool | None = None
 
     def __post_init__(self) -> None:
         if self.bit_depth is not None and not 8 <= int(self.bit_depth) <= 16:
@@ -172,9 +174,32 @@ def read_image(path: str | os.PathLike, options: ImageOptions | None = None) -> 
         raise SurveyError(f"{path}: --bayer given but the image already has colour channels")
     rgb = arr[..., :3]
     out = _normalise(path, rgb, options.bit_depth)
-    if options.srgb:
+    srgb = options.srgb
+    if srgb is None:
+        srgb = image_encoding(path, rgb.dtype) == "srgb"
+    if srgb:
         out = srgb_to_linear(out)
     return out
+
+
+def image_encoding(path: str | os.PathLike, dtype: np.dtype | None = None) -> str:
+    """``"srgb"`` or ``"linear"``: how an image file's values are encoded.
+
+    From the file's own metadata where it says (ICC profile, EXIF colour space, PNG
+    ``sRGB``/``gAMA`` chunks; :func:`seacolour.survey.encoding.detect_encoding`), otherwise
+    by its bit depth: 8-bit files are sRGB (what cameras and every viewer assume), 16-bit
+    and float files linear (what raw converters and our simulator write).
+    """
+    from seacolour.survey.encoding import detect_encoding, read_metadata
+
+    path = Path(path)
+    if dtype is None:
+        dtype = _decode(path).dtype
+    try:
+        meta = read_metadata(path)
+    except (OSError, ValueError):
+        meta = None
+    return detect_encoding(meta, 8 if np.dtype(dtype) == np.uint8 else 16)[0]
 
 
 def _demosaic(path: Path, raw: np.ndarray, pattern: str) -> np.ndarray:
@@ -261,6 +286,14 @@ def range_size(path: str | os.PathLike) -> tuple[int, int] | None:
     except Exception:  # unreadable here: read_range will report it properly
         return None
     return None
+
+
+def linear_to_srgb(values: np.ndarray) -> np.ndarray:
+    """Apply the sRGB transfer function (IEC 61966-2-1) to linear values in [0, 1]."""
+    v = np.clip(np.asarray(values, dtype=np.float32), 0.0, 1.0)
+    low = v * np.float32(12.92)
+    high = np.float32(1.055) * v ** np.float32(1 / 2.4) - np.float32(0.055)
+    return np.where(v <= 0.0031308, low, high).astype(np.float32)
 
 
 def srgb_to_linear(values: np.ndarray) -> np.ndarray:
@@ -359,8 +392,9 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
     return _atomic_write(Path(path), lambda tmp: tmp.write_bytes(data))
 
 
-def write_image(path: str | os.PathLike, rgb: np.ndarray, fmt: str = "png16") -> Path:
-    """Write a linear RGB image in [0, 1] atomically.
+def write_image(path: str | os.PathLike, rgb: np.ndarray, fmt: str = "png16", *,
+                encoding: str = "linear", metadata: object | None = None) -> Path:
+    """Write a linear RGB image in [0, 1] atomically, in the given encoding.
 
     Parameters
     ----------
@@ -369,7 +403,15 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray, fmt: str = "png16") ->
     rgb : numpy.ndarray
         ``(H, W, 3)`` float array; values are clipped to [0, 1], NaN is written as 0.
     fmt : {"png16", "tif16", "jpg8"}
-        16-bit PNG, 16-bit TIFF (deflate) or an 8-bit JPEG preview (quality 95).
+        16-bit PNG, 16-bit TIFF (deflate) or an 8-bit JPEG (quality 95).
+    encoding : {"linear", "srgb"}
+        How the stored values encode the linear ``rgb``: as they are, or through the sRGB
+        transfer function (what 8-bit files and every viewer expect).
+    metadata : ImageMetadata or path-like, optional
+        A source image whose EXIF, XMP and ICC profile go into the output (JPEG and PNG;
+        :func:`seacolour.survey.encoding.copy_metadata_jpeg`): camera, lens, GPS, time
+        stamps and orientation survive, so a corrected set drops into photogrammetry tools
+        unchanged. A PNG output is marked ``gAMA`` 1.0 when linear.
 
     Returns
     -------
@@ -384,7 +426,16 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray, fmt: str = "png16") ->
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"rgb must have shape (H, W, 3), got {rgb.shape}")
+    if encoding not in ENCODINGS:
+        raise ValueError(f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
     clean = np.clip(np.nan_to_num(rgb.astype(np.float32), nan=0.0), 0.0, 1.0)
+    if encoding == "srgb":
+        clean = linear_to_srgb(clean)
+    meta = None
+    if metadata is not None:
+        from seacolour.survey.encoding import ImageMetadata, read_metadata
+
+        meta = metadata if isinstance(metadata, ImageMetadata) else read_metadata(metadata)
     if fmt == "tif16":
         import tifffile
 
@@ -405,7 +456,16 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray, fmt: str = "png16") ->
         ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
     if not ok:
         raise ValueError(f"{path}: could not encode image as {fmt}")
-    return write_bytes_atomic(path, buf.tobytes())
+    data = buf.tobytes()
+    if meta is not None:
+        from seacolour.survey.encoding import copy_metadata_jpeg, png_with_metadata
+
+        if fmt == "jpg8":
+            # The source's ICC profile describes sRGB values: only keep it for sRGB output.
+            data = copy_metadata_jpeg(meta, data, icc=encoding == "srgb")
+        else:
+            data = png_with_metadata(data, meta, linear=encoding == "linear")
+    return write_bytes_atomic(path, data)
 
 
 def write_float_tiff(path: str | os.PathLike, array: np.ndarray) -> Path:

@@ -1,0 +1,219 @@
+"""Per-image exposure: from EXIF when the camera recorded it, else from correspondences.
+
+Cameras on ROVs and in divers' hands expose each frame on their own (auto-exposure), so the
+same surface point is brighter in one frame than in the next by a factor that has nothing to
+do with water or lights. Every correction assumes a fixed exposure; this module finds the
+factor of each image so that frames can be normalised before anything else:
+
+* from EXIF, the sensor signal is proportional to ``exposure_time * ISO / f_number**2``
+  (:func:`exposure_from_values`);
+* otherwise from SfM tracks seen in several frames (:func:`fit_exposure`): in log luminance
+  ``log Y_obs = log R_point + log g_image``, solved by sparse least squares with a Huber
+  loss (glints, fish and marine snow are outliers), one gain per image shared by the three
+  channels.
+
+Only ratios between images are known: the gains are normalised to a geometric mean of 1,
+so normalising keeps the survey's overall brightness (the global scale is grey world's).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["ExposureFit", "exposure_from_values", "fit_exposure"]
+
+_DARK = 2.0 / 255.0  # below: log luminance is mostly noise and quantisation
+_BRIGHT = 0.98  # above, in any channel: clipped, the ratio is wrong
+
+
+@dataclass(frozen=True)
+class ExposureFit:
+    """One exposure factor per image.
+
+    Attributes
+    ----------
+    gains : dict of str to float
+        Image stem -> relative exposure (the image is ``gain`` times brighter than a frame
+        of the survey's mean exposure); geometric mean 1 over the images found.
+    source : str
+        ``"exif"``, ``"correspondences"`` or ``"none"`` (no information: every gain 1).
+    observations : int
+        Observations used (correspondences only).
+    residual : float
+        Robust spread of the log-luminance residuals (correspondences only; 0 otherwise).
+    unconstrained : tuple of str
+        Images without enough observations to fit a gain (kept at 1).
+    """
+
+    gains: dict[str, float] = field(default_factory=dict)
+    source: str = "none"
+    observations: int = 0
+    residual: float = 0.0
+    unconstrained: tuple[str, ...] = ()
+
+    def gain(self, stem: str) -> float:
+        """The factor of image ``stem`` (1 when unknown)."""
+        return float(self.gains.get(stem, 1.0))
+
+    @property
+    def spread(self) -> float:
+        """Brightest over darkest exposure (1 when every gain is equal)."""
+        if not self.gains:
+            return 1.0
+        values = np.array(list(self.gains.values()))
+        return float(values.max() / values.min())
+
+    def to_dict(self) -> dict:
+        return {"source": self.source, "gains": dict(self.gains),
+                "observations": self.observations, "residual": self.residual,
+                "unconstrained": list(self.unconstrained)}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ExposureFit:
+        gains = {str(k): float(v) for k, v in dict(data.get("gains") or {}).items()}
+        if not all(np.isfinite(v) and v > 0 for v in gains.values()):
+            raise ValueError("exposure gains must be finite and positive")
+        return cls(gains, str(data.get("source", "none")), int(data.get("observations", 0)),
+                   float(data.get("residual", 0.0)),
+                   tuple(str(s) for s in data.get("unconstrained", ())))
+
+
+def _normalised(stems, values) -> dict[str, float]:
+    values = np.asarray(values, dtype=np.float64)
+    scale = np.exp(np.mean(np.log(values)))
+    return {stem: float(v / scale) for stem, v in zip(stems, values, strict=True)}
+
+
+def exposure_from_values(values: dict[str, float | None]) -> ExposureFit | None:
+    """Gains from recorded exposures (``exposure_time * ISO / f_number**2`` per stem).
+
+    Returns None unless every image has a positive, finite value: a survey with exposures
+    recorded for only some frames cannot be normalised from them.
+
+    Examples
+    --------
+    >>> fit = exposure_from_values({"a": 1 / 100, "b": 1 / 400})
+    >>> round(fit.gain("a") / fit.gain("b"), 6), fit.source
+    (4.0, 'exif')
+    """
+    if not values or any(v is None or not np.isfinite(v) or v <= 0 for v in values.values()):
+        return None
+    return ExposureFit(_normalised(list(values), list(values.values())), "exif")
+
+
+def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
+                 stems: list[str] | tuple[str, ...], *, covariates: np.ndarray | None = None,
+                 iterations: int = 5, huber: float = 0.1,
+                 min_observations: int = 10) -> ExposureFit:
+    """Per-image gains from the luminance of SfM tracks seen in several images.
+
+    Solves ``log Y_obs = log R_point + log g_image`` in the least-squares sense, robustly
+    (iteratively reweighted: a Huber loss first, ``huber`` in log units, 0.1 = 10%, then
+    Tukey's biweight at 4.685 robust standard deviations), by sparse LSQR
+    over the point reflectances and the image gains together (the track graph of a survey
+    is a long chain: alternating means converge far too slowly on it).
+
+    Parameters
+    ----------
+    values : numpy.ndarray
+        ``(M, 3)`` linear RGB box samples of the observations.
+    point, image : numpy.ndarray
+        ``(M,)`` track and image index of each observation (image indexes ``stems``).
+    stems : sequence of str
+        The images.
+    covariates : numpy.ndarray, optional
+        ``(M, K)`` what else makes an observation brighter or darker, fitted as shared
+        linear terms of the log luminance: e.g. ``log d`` and ``d`` (strobes' spreading and
+        the water's attenuation: a strobe-lit frame taken from higher up is darker without
+        any change of exposure) and the squared distance from the image centre
+        (vignetting). Rows with a non-finite covariate are left out.
+    iterations : int
+        Reweighting rounds.
+    huber : float
+        Huber threshold on log-luminance residuals.
+    min_observations : int
+        Images with fewer usable observations keep gain 1 (listed as unconstrained).
+
+    Returns
+    -------
+    ExposureFit
+        Gains with geometric mean 1 over the constrained images.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> R = rng.uniform(0.1, 0.5, 200)
+    >>> g = np.array([1.0, 2.0, 0.5])
+    >>> point = np.tile(np.arange(200), 3)
+    >>> image = np.repeat(np.arange(3), 200)
+    >>> values = (R[point] * g[image])[:, None] * np.ones(3)
+    >>> fit = fit_exposure(values, point, image, ["a", "b", "c"])
+    >>> round(fit.gain("b") / fit.gain("a"), 3), round(fit.gain("c") / fit.gain("a"), 3)
+    (2.0, 0.5)
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.linalg import lsqr
+
+    values = np.asarray(values, dtype=np.float64)
+    point = np.asarray(point, dtype=np.int64)
+    image = np.asarray(image, dtype=np.int64)
+    stems = list(stems)
+    if values.ndim != 2 or values.shape[1] != 3 or values.shape[0] != len(point) \
+            or len(image) != len(point):
+        raise ValueError("values must be (M, 3) with one point and image index per row")
+    usable = (np.isfinite(values).all(axis=1) & (values.max(axis=1) < _BRIGHT))
+    y = values @ np.array([0.2126, 0.7152, 0.0722])
+    usable &= y > _DARK
+    extra = np.zeros((len(point), 0)) if covariates is None else np.asarray(
+        covariates, dtype=np.float64).reshape(len(point), -1)
+    usable &= np.isfinite(extra).all(axis=1)
+    per_image = np.bincount(image[usable], minlength=len(stems))
+    usable &= per_image[image] >= min_observations
+    # A track needs two usable views to tell gains apart.
+    per_point = np.bincount(point[usable], minlength=point.max() + 1 if len(point) else 0)
+    usable &= per_point[point] >= 2
+    per_image = np.bincount(image[usable], minlength=len(stems))
+    constrained = per_image >= min_observations
+    loose = tuple(s for s, c in zip(stems, constrained, strict=True) if not c)
+    if constrained.sum() < 2:
+        return ExposureFit({s: 1.0 for s in stems}, "none", 0, 0.0, tuple(stems))
+    p_ids, p_col = np.unique(point[usable], return_inverse=True)
+    i_ids, i_col = np.unique(image[usable], return_inverse=True)
+    n_p, n_i, m = len(p_ids), len(i_ids), int(usable.sum())
+    target = np.log(y[usable])
+    shared = extra[usable]
+    shared = shared - shared.mean(axis=0)  # centred: the constant belongs to the points
+    n_k = shared.shape[1]
+    rows = np.concatenate([np.arange(m), np.arange(m), np.repeat(np.arange(m), n_k),
+                           np.full(n_i, m)])
+    cols = np.concatenate([p_col, n_p + i_col, np.tile(n_p + n_i + np.arange(n_k), m),
+                           n_p + np.arange(n_i)])
+    weights = np.ones(m)
+    solution = np.zeros(n_p + n_i + n_k)
+    for round_ in range(max(1, iterations)):
+        w = np.sqrt(weights)
+        # The last row fixes the gauge: the log gains sum to 0 (geometric mean 1).
+        data = np.concatenate([w, w, (shared * w[:, None]).ravel(), np.ones(n_i)])
+        a = coo_matrix((data, (rows, cols)), shape=(m + 1, n_p + n_i + n_k)).tocsr()
+        rhs = np.concatenate([w * target, [0.0]])
+        solution = lsqr(a, rhs, atol=1e-10, btol=1e-10, iter_lim=20 * (n_p + n_i),
+                        x0=solution)[0]
+        residual = (target - solution[p_col] - solution[n_p + i_col]
+                    - shared @ solution[n_p + n_i:])
+        size = np.abs(residual)
+        if round_ == 0:
+            weights = np.where(size <= huber, 1.0, huber / np.maximum(size, 1e-12))
+        else:
+            # Then Tukey's biweight at 4.685 robust sigmas: a Huber loss still lets glints
+            # and fish pull every gain along a chain of frames; a redescending one does not.
+            scale = max(1.4826 * float(np.median(size)), 1e-4)
+            weights = np.clip(1.0 - (size / (4.685 * scale)) ** 2, 0.0, None) ** 2
+    log_gain = solution[n_p:n_p + n_i]
+    log_gain -= log_gain.mean()
+    gains = {s: 1.0 for s in stems}
+    for index, value in zip(i_ids, log_gain, strict=True):
+        gains[stems[index]] = float(np.exp(value))
+    scale = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
+    return ExposureFit(gains, "correspondences", m, scale, loose)

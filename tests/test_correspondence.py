@@ -1,0 +1,133 @@
+"""Correspondence measures, exposure from tracks, and the auto mode's choice."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from seacolour.correspondence import (
+    TrackSamples,
+    read_tracks,
+    sample_box,
+    split_tracks,
+    structure_kept,
+    track_inconsistency,
+)
+from seacolour.exposure import exposure_from_values, fit_exposure
+from seacolour.selection import CandidateScore, choose_mode
+from seacolour.survey.io import read_image
+
+
+def test_split_is_fixed_disjoint_and_sized():
+    a = split_tracks(1001, 0.5, seed=3)
+    assert a.sum() == 500 or a.sum() == 501
+    assert (split_tracks(1001, 0.5, seed=3) == a).all()
+    assert not (split_tracks(1001, 0.5, seed=4) == a).all()
+    with pytest.raises(ValueError, match="fraction"):
+        split_tracks(10, 1.0)
+
+
+def test_sample_box_is_the_box_mean_and_drops_the_rim():
+    rng = np.random.default_rng(0)
+    image = rng.uniform(size=(20, 30, 3))
+    uv = np.array([[10.7, 5.2], [0.5, 0.5], [29.5, 19.5], [3.0, 3.0]])
+    values, inside = sample_box(image, uv, radius=1)
+    assert inside.tolist() == [True, False, False, True]
+    np.testing.assert_allclose(values[0], image[4:7, 9:12].mean(axis=(0, 1)))
+    np.testing.assert_allclose(values[3], image[2:5, 2:5].mean(axis=(0, 1)))
+    assert np.isnan(values[1]).all()
+
+
+def test_tracks_of_the_simulator_see_the_same_albedo(sim_survey):
+    """On the true albedo the tracks agree far better than on the raw images."""
+    survey, truth = sim_survey.survey, sim_survey.truth
+    tracks = read_tracks(survey / "sfm", seed=0)
+    assert tracks.n_points > 100
+    assert (tracks.views_per_track() >= 2).all()
+    assert 0.45 < tracks.held_out.mean() < 0.55
+    import tifffile
+
+    raw, albedo = TrackSamples.zeros(tracks.n_points), TrackSamples.zeros(tracks.n_points)
+    for name in tracks.names:
+        stem = name.rsplit(".", 1)[0]
+        obs = tracks.in_image(name)
+        raw.add(tracks, obs, read_image(survey / "images" / name))
+        albedo.add(tracks, obs, tifffile.imread(truth / "albedo" / f"{stem}.tif"))
+    raw_index, kept = track_inconsistency(raw)
+    albedo_index, _ = track_inconsistency(albedo)
+    held, _ = track_inconsistency(raw, mask=tracks.held_out)
+    assert kept > 100
+    assert albedo_index["mean"] < 0.5 * raw_index["mean"]
+    assert abs(held["mean"] - raw_index["mean"]) < 0.25 * raw_index["mean"]
+
+
+def test_a_constant_image_set_is_refused_not_scored_zero(sim_survey):
+    tracks = read_tracks(sim_survey.survey / "sfm")
+    flat = TrackSamples.zeros(tracks.n_points)
+    for name in tracks.names:
+        flat.add(tracks, tracks.in_image(name), np.full((120, 160, 3), 0.4))
+    with pytest.raises(ValueError, match="no spread"):
+        track_inconsistency(flat)
+
+
+def test_structure_kept_sees_haze_blur_speckle_and_flattening():
+    import cv2
+
+    rng = np.random.default_rng(1)
+    base = cv2.GaussianBlur(rng.uniform(0.02, 0.6, (240, 320, 3)).astype(np.float32),
+                            (0, 0), 2)
+    lighting = np.linspace(0.5, 1.5, 320, dtype=np.float32)[None, :, None]
+    assert structure_kept(base, base * lighting) > 0.97  # smooth lighting change: kept
+    assert structure_kept(base, 0.3 * base + 0.5) < structure_kept(base, 0.8 * base + 0.05)
+    blurred = cv2.GaussianBlur(base, (0, 0), 6)
+    assert structure_kept(base, blurred) < 0.6
+    speckled = base.copy()
+    mask = rng.uniform(size=base.shape[:2]) < 0.05
+    speckled[mask] = rng.choice([0.0, 1.0], size=(mask.sum(), 3))
+    assert structure_kept(base, speckled) < 0.85
+    assert structure_kept(base, np.full_like(base, 0.3)) == 0.0
+
+
+def test_exposure_from_a_chain_of_overlapping_frames_with_outliers():
+    """A long sequence where each frame overlaps only its neighbours, 5% glints."""
+    rng = np.random.default_rng(2)
+    n_images, per_image = 40, 300
+    truth = np.exp(rng.normal(0, 0.3, n_images))
+    point, image = [], []
+    for i in range(n_images):
+        # points i*150 ... i*150+300: half shared with the next frame
+        ids = np.arange(i * 150, i * 150 + per_image)
+        point.append(ids)
+        image.append(np.full(per_image, i))
+    point, image = np.concatenate(point), np.concatenate(image)
+    reflectance = rng.uniform(0.05, 0.4, point.max() + 1)
+    y = reflectance[point] * truth[image] * np.exp(rng.normal(0, 0.02, len(point)))
+    glint = rng.uniform(size=len(point)) < 0.05
+    y[glint] *= 3.0
+    values = np.clip(y[:, None] * np.ones(3), 0, 1.0)
+    fit = fit_exposure(values, point, image, [f"i{k}" for k in range(n_images)])
+    found = np.array([fit.gain(f"i{k}") for k in range(n_images)])
+    expected = truth / np.exp(np.log(truth).mean())
+    assert fit.source == "correspondences"
+    np.testing.assert_allclose(found, expected, rtol=0.02)
+    assert fit.spread == pytest.approx(expected.max() / expected.min(), rel=0.03)
+
+
+def test_exposure_needs_every_image_recorded():
+    assert exposure_from_values({"a": 0.01, "b": None}) is None
+    fit = exposure_from_values({"a": 0.01, "b": 0.02, "c": 0.04})
+    assert fit.gain("c") / fit.gain("a") == pytest.approx(4.0)
+    assert np.prod([fit.gain(s) for s in "abc"]) == pytest.approx(1.0)
+
+
+def test_choice_falls_back_to_exposure_only_when_nothing_beats_raw():
+    raw = CandidateScore({"mean": 0.10}, 1.0)
+    picks = {"none": CandidateScore({"mean": 0.105}, 1.0),
+             "pixel": CandidateScore({"mean": 0.2}, 0.95),
+             "attenuation": CandidateScore(None, 0.9, "no spread in channel R")}
+    choice = choose_mode(raw, picks)
+    assert (choice.chosen, choice.beats_raw) == ("none", False)
+    assert "not below raw" in choice.reasons["pixel"]
+    assert choice.reasons["attenuation"].startswith("cannot be scored")
+    with pytest.raises(ValueError, match="none"):
+        choose_mode(raw, {"pixel": picks["pixel"]})
