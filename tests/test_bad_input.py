@@ -293,7 +293,10 @@ def image_1bit_tiff_as_bayer(root, model, make_tiny_survey):
     for k, mosaic in enumerate((np.full((6, 8), 7, np.uint8), np.ones((6, 8), bool))):
         (raw / "images" / f"s{k}.png").unlink()
         tifffile.imwrite(raw / "images" / f"s{k}.tif", mosaic)
-    return [refused([cmd, raw, "--bayer", "RGGB"],
+    # The tiny survey has no sfm/: fit the paper's mode without exposure normalisation, so
+    # --mode auto's "no sfm/ model" warning does not join the one error line.
+    paper = {"check": [], "fit": ["--mode", "attenuation", "--exposure", "off"]}
+    return [refused([cmd, raw, "--bayer", "RGGB", *paper[cmd]],
                     "s1.tif: Bayer mosaic must be 8- or 16-bit integers, got bool")
             for cmd in ("check", "fit")]
 
@@ -354,7 +357,9 @@ def range_unknown_everywhere(root, model):
 
 def range_unknown_everywhere_fit(root, model):
     _unknown_everywhere(root)
-    return _all(root, model, ("fit",), "/ranges", "no known")
+    # The paper's range-dependent mode needs known ranges (--mode auto would fall back).
+    return [refused([*args, "--mode", "attenuation"], "/ranges", "no known")
+            for args in _commands(root, model, "fit")]
 
 
 def range_other_size_correct(root, model):
@@ -569,7 +574,8 @@ def fit_values(root, model):
             usage([*fit, "--target-std", "inf"], "--target-std"),
             usage([*fit, "--target-std", "0.9"], "--target-std"),
             refused([*fit, "--mode", "magic"],
-                    "mode must be one of greyworld, pixel, attenuation, multiview, got 'magic'"),
+                    "mode must be one of auto, none, greyworld, pixel, attenuation, multiview, "
+                    "got 'magic'"),
             refused([*fit, "--bayer", "XYZW"], "bayer must be one of RGGB, BGGR, GRBG, GBRG")]
 
 
@@ -578,7 +584,7 @@ def correct_values(root, model):
     out = ["--out", root.parent / "out"]
     return [usage([*correct, *out, "--workers", "0"], "--workers"),
             refused([*correct, *out, "--format", "bmp"],
-                    "fmt must be one of png16, tif16, jpg8, got 'bmp'"),
+                    "fmt must be one of auto, png16, tif16, jpg8, got 'bmp'"),
             refused([*correct, "--out", root / "images"],
                     "images: refusing to write corrected images into an input folder")]
 
@@ -591,12 +597,12 @@ def run_values(root, model):
             usage([*run, "--workers", "0"], "--workers"),
             usage([*run, "--target-mean", "2"], "--target-mean"),
             refused([*run, "--target-std", "-1"], "target_std must be finite and > 0"),
-            refused([*run, "--mode", "magic"], "mode must be one of greyworld")]
+            refused([*run, "--mode", "magic"], "mode must be one of auto, none, greyworld")]
 
 
 def run_format(root, model):
     return [refused(["run", root, "--out", root.parent / "run", "--format", "bmp"],
-                    "fmt must be one of png16, tif16, jpg8, got 'bmp'")]
+                    "fmt must be one of auto, png16, tif16, jpg8, got 'bmp'")]
 
 
 def ranges_values(root, model):

@@ -57,9 +57,13 @@ def test_simulate_fit_inspect_correct_in_process(tmp_path):
     assert (tmp_path / "s-truth" / "params.json").is_file()
 
     model = tmp_path / "m.npz"
-    result = runner.invoke(app, ["-q", "fit", str(survey), "--out", str(model), "--grid", "8"])
+    # the paper's attenuation fit and target (not --mode auto's pick nor the natural target)
+    paper = ["--mode", "attenuation", "--target-mean", "0.5", "--target-std", "0.16",
+             "--exposure", "off"]
+    result = runner.invoke(app, ["-q", "fit", str(survey), "--out", str(model), "--grid", "8",
+                                 *paper])
     assert result.exit_code == 0, result.output
-    again = runner.invoke(app, ["-q", "fit", str(survey), "--out", str(model)])
+    again = runner.invoke(app, ["-q", "fit", str(survey), "--out", str(model), *paper])
     assert again.exit_code == 1 and "exists; pass overwrite=True (--overwrite)" in again.output
 
     shown = runner.invoke(app, ["inspect", str(model)])
@@ -141,8 +145,11 @@ def test_bad_survey_is_one_line_and_writes_nothing(tmp_path, breaks, make_tiny_s
     root = make_tiny_survey(tmp_path / "survey")
     expected = breaks(root)
     before = sorted(p.relative_to(root) for p in root.rglob("*"))
-    # --strict: an unreadable image is an error, not a skipped image
-    for args in (["fit", str(root), "--strict"], ["check", str(root)]):
+    # --strict: an unreadable image is an error, not a skipped image. The tiny survey has no
+    # sfm/: fit the paper's mode without exposure normalisation, so that --mode auto's
+    # "no sfm/ model" warning does not join the one error line.
+    fit = ["fit", str(root), "--strict", "--mode", "attenuation", "--exposure", "off"]
+    for args in (fit, ["check", str(root)]):
         result = runner.invoke(app, ["-q", *args])
         assert result.exit_code == 1, result.output
         lines = result.output.strip().splitlines()

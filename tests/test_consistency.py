@@ -272,7 +272,8 @@ def corrected_run(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("fig9")
     sim = simulate_survey(root / "survey", n_images=300, size=(96, 72), seed=0)
-    run = run_survey(sim.survey, root / "run", compare=True, evaluate=False)
+    run = run_survey(sim.survey, root / "run", mode="attenuation", compare=True,
+                     evaluate=False, target_mean=0.5, target_std=0.16, exposure="off")
     sets = {"pixel": run.compared["pixel"], "attenuation": run.images}
     return consistency_survey(sim.survey, sets, root / "consistency", evaluate=False,
                               map_cells=32)

@@ -505,7 +505,7 @@ def _contrast_by_range(sim, stats, fit) -> np.ndarray:
     from seacolour.survey.contract import discover_survey
     from seacolour.survey.io import read_image, read_range
 
-    params = correction_params(stats, fit=fit)
+    params = correction_params(stats, fit=fit, target_mean=0.5, target_std=0.16)
     ys, albedos, ranges = [], [], []
     for item in discover_survey(sim.survey).items:
         albedo = read_image(sim.truth / "albedo" / f"{Path(item.image).stem}.tif")

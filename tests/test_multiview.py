@@ -148,7 +148,10 @@ def test_multiview_mode_end_to_end(sim_survey, tmp_path):
     from seacolour.survey import discover_survey, load_item
 
     survey = sim_survey.survey
-    path = fit_survey(survey, mode="multiview", out=tmp_path / "m.npz", grid=8, sample=None)
+    # Without exposure normalisation (the simulator's exposure is fixed): with the default
+    # exposure="auto" the recovered b was 0.47/0.17/0.14 against the true 0.45/0.12/0.09.
+    path = fit_survey(survey, mode="multiview", out=tmp_path / "m.npz", grid=8, sample=None,
+                      exposure="off")
     params = load_model(path)
     assert params.mode == "multiview" and params.fit is not None
     mv = params.multiview
@@ -169,7 +172,8 @@ def test_multiview_mode_end_to_end(sim_survey, tmp_path):
     assert len(out) == 24
     index = {name: evaluate_survey(survey, folder)["inconsistency_index"]["mean"]
              for name, folder in (("multiview", tmp_path / "mv"),)}
-    attenuation = fit_survey(survey, out=tmp_path / "a.npz", grid=8, sample=None)
+    attenuation = fit_survey(survey, mode="attenuation", out=tmp_path / "a.npz", grid=8,
+                             sample=None, exposure="off")
     correct_survey(survey, attenuation, tmp_path / "att")
     index["attenuation"] = evaluate_survey(survey, tmp_path / "att")["inconsistency_index"][
         "mean"]

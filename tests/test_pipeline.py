@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from seacolour.correct import MODES
 from seacolour.model import load_model
 from seacolour.pipeline import correct_survey, fit_survey, run_survey, sample_items
 from seacolour.simulate import simulate_survey
@@ -23,7 +24,10 @@ def survey(sim_survey, tmp_path_factory):
 
 
 def test_fit_then_correct_greyworld_hits_the_target(survey, tmp_path):
-    model = fit_survey(survey, mode="greyworld", out=tmp_path / "m.npz", sample=None)
+    # The paper's target (the default is now the survey's own level and contrast), on the
+    # raw images (no exposure normalisation), so Eq. 13-14's numbers hold.
+    model = fit_survey(survey, mode="greyworld", out=tmp_path / "m.npz", sample=None,
+                       target_mean=0.5, target_std=0.16, exposure="off")
     written = correct_survey(survey, model, tmp_path / "out").written
     assert [p.stem for p in written] == [i.stem for i in discover_survey(survey).items]
     pixels = np.concatenate([read_image(p).reshape(-1, 3) for p in written])
@@ -87,7 +91,9 @@ def test_default_model_location_and_survey_description(survey, tmp_path):
     assert path == copy / "seacolour" / "model.npz"
     params = load_model(path)
     assert params.survey["images"] == 24 and params.survey["images_used"] == 10
-    assert params.samples["images"] == 10 and params.mode == "attenuation"
+    # The default mode is "auto": it picks one of the modes and records why.
+    assert params.samples["images"] == 10 and params.mode in MODES
+    assert params.selection
 
 
 def test_statistics_do_not_depend_on_the_number_of_threads(survey, tmp_path):
@@ -131,8 +137,10 @@ def acceptance_run(tmp_path_factory):
     """>= 200 images of the default preset: the issue's acceptance survey, at test size."""
     root = tmp_path_factory.mktemp("acceptance")
     sim = simulate_survey(root / "survey", n_images=200, size=(170, 128), seed=0)
-    return run_survey(sim.survey, root / "run", compare=True, truth=sim.truth, grid=4,
-                      report=False)
+    # The paper's setting: its correction, target and no exposure normalisation.
+    return run_survey(sim.survey, root / "run", mode="attenuation", compare=True,
+                      truth=sim.truth, grid=4, report=False, target_mean=0.5,
+                      target_std=0.16, exposure="off")
 
 
 def test_paper_ordering_of_the_corrections(acceptance_run):

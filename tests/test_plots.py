@@ -34,7 +34,8 @@ W, H = 160, 120
 def run(sim_survey, tmp_path_factory):
     """The survey corrected in all three modes (attenuation model), no evaluation."""
     out = tmp_path_factory.mktemp("plots_run") / "run"
-    result = run_survey(sim_survey.survey, out, compare=True, evaluate=False)
+    result = run_survey(sim_survey.survey, out, mode="attenuation", compare=True,
+                        evaluate=False)
     return result, load_model(result.model)
 
 
@@ -71,7 +72,11 @@ def test_make_plots_writes_all_and_refuses_to_overwrite(sim_survey, run, image_s
                          stems=["img_0003", "img_0020"],
                          progress=lambda d, t: calls.append((d, t)))
     out = survey / "seacolour" / "plots"
-    assert written == {name: out / file for name, file in PLOT_FILES.items()}
+    expected = {name: out / file for name, file in PLOT_FILES.items()}
+    # A model with per-image exposures (exposure="auto", the default) also plots them.
+    assert load_model(result.model).exposure is not None
+    expected["exposure"] = out / "exposure.png"
+    assert written == expected
     for path in written.values():
         _check_png(path)
     _no_temporaries(out)

@@ -59,7 +59,7 @@ def _plots(survey: Path, run: Path) -> None:
 def run(sim_survey, tmp_path_factory) -> Path:
     """``run_survey(..., compare=True)`` on the simulated survey, with plots."""
     out = tmp_path_factory.mktemp("report") / "run"
-    run_survey(sim_survey.survey, out, compare=True, report=False)
+    run_survey(sim_survey.survey, out, mode="attenuation", compare=True, report=False)
     _plots(sim_survey.survey, out)
     return out
 

@@ -209,7 +209,8 @@ def _print_metrics(rows: dict[str, dict]) -> None:
     from rich.table import Table
 
     has_truth = any("albedo_r2" in m for m in rows.values())
-    table = Table(title="inconsistency index on the mesh and on SfM tracks (lower is better)"
+    table = Table(title="inconsistency on the mesh (inc) and on SfM tracks (trk: all, held: "
+                        "held-out; lower is better), structure kept (higher is better)"
                   + (" | albedo R² (higher is better)" if has_truth else ""))
     table.add_column("images", no_wrap=True)
     for key in ("R", "G", "B", "mean"):
@@ -220,9 +221,9 @@ def _print_metrics(rows: dict[str, dict]) -> None:
     table.add_column("cast", justify="right")
     has_tracks = any("held_out_index" in m for m in rows.values())
     if has_tracks:
-        table.add_column("tracks", justify="right")
-        table.add_column("held-out", justify="right")
-        table.add_column("structure", justify="right")
+        table.add_column("trk", justify="right")
+        table.add_column("held", justify="right")
+        table.add_column("struct", justify="right")
     for name, metrics in rows.items():
         cells = [name, *(f"{metrics['inconsistency_index'][k]:.3f}"
                          for k in ("R", "G", "B", "mean"))]

@@ -39,7 +39,12 @@ def test_lossless_round_trip(tmp_path, rgb, fmt, suffix, tol):
 def test_jpeg_preview_round_trip(tmp_path):
     u, v = np.meshgrid(np.linspace(0.1, 0.9, 64), np.linspace(0.2, 0.8, 48))
     smooth = np.dstack([u, v, np.full_like(u, 0.5)]).astype(np.float32)
-    back = read_image(write_image(tmp_path / "a.jpg", smooth, "jpg8"))
+    # 8-bit files are read as sRGB by default: write the preview sRGB-encoded to round-trip
+    back = read_image(write_image(tmp_path / "a.jpg", smooth, "jpg8", encoding="srgb"))
+    assert np.abs(back - smooth).mean() < 0.01
+    # a linear-valued JPEG round-trips when read as linear
+    linear = write_image(tmp_path / "b.jpg", smooth, "jpg8", encoding="linear")
+    back = read_image(linear, ImageOptions(srgb=False))
     assert np.abs(back - smooth).mean() < 0.01
 
 
@@ -54,7 +59,11 @@ def test_png_channel_order_is_rgb(tmp_path):
 def test_8bit_normalisation(tmp_path):
     data = np.full((3, 3, 3), 51, np.uint8)
     cv2.imwrite(str(tmp_path / "a.png"), data)
-    np.testing.assert_allclose(read_image(tmp_path / "a.png"), 0.2, atol=1e-7)
+    image = read_image(tmp_path / "a.png", ImageOptions(srgb=False))
+    np.testing.assert_allclose(image, 0.2, atol=1e-7)
+    # by default an 8-bit file is sRGB-encoded and linearised on read
+    np.testing.assert_allclose(read_image(tmp_path / "a.png"),
+                               srgb_to_linear(np.float32(0.2)), rtol=1e-6)
 
 
 def test_12bit_data_in_16bit_container(tmp_path):

@@ -1,0 +1,46 @@
+"""The real public-domain set ../shared/data/whitepoint-rov end to end (sfm, then run)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import pytest
+
+from seacolour.cli import app
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "whitepoint-rov"
+
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not (DATA / "images").is_dir(),
+                                 reason=f"real data set not found at {DATA}")]
+
+
+def test_whitepoint_sfm_then_run_with_defaults(tmp_path):
+    from typer.testing import CliRunner
+
+    survey = tmp_path / "wp"
+    shutil.copytree(DATA / "images", survey / "images")
+    for path in (survey / "images").iterdir():
+        path.chmod(0o644)
+    runner = CliRunner()
+    done = runner.invoke(app, ["-q", "sfm", str(survey)])
+    assert done.exit_code == 0, done.output
+    assert "20 of 20 images registered" in done.output
+    done = runner.invoke(app, ["-q", "run", str(survey), "--out", str(tmp_path / "run"),
+                               "--no-report"])
+    assert done.exit_code == 0, done.output
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    model_sets = [name for name in metrics if name != "raw"]
+    assert len(model_sets) == 1
+    chosen = metrics[model_sets[0]]
+    # held-out correspondences: below the raw images; image structure kept
+    assert chosen["held_out_index"]["mean"] < metrics["raw"]["held_out_index"]["mean"]
+    assert chosen["structure_kept"] >= 0.85
+    # JPEG in, JPEG out: same names, size and 8-bit sRGB encoding
+    for source in sorted((survey / "images").iterdir()):
+        out = tmp_path / "run" / "images" / source.name
+        assert out.is_file()
+        assert cv2.imread(str(out)).shape == cv2.imread(str(source)).shape
