@@ -18,6 +18,8 @@ and listed in the model (``survey.skipped``) or in the correction's job journal,
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import logging
 import os
 from collections.abc import Callable, Sequence
@@ -567,7 +569,7 @@ def _select_mode(found: Survey, params: CorrectionParams, tracks: Tracks | None,
         chosen = "attenuation" if "attenuation" in modes else "pixel"
         log.warning("--mode auto: no SfM tracks to score the modes on; using %r unverified",
                     chosen)
-        return replace_selection(params.with_mode(chosen), {
+        return _with_selection(params.with_mode(chosen), {
             "chosen": chosen, "scored": False, "not_applicable": not_applicable,
             "why": "no SfM tracks (sfm/ with points3D) to score on"})
     scored_items = [item for item in found.items
@@ -578,8 +580,7 @@ def _select_mode(found: Survey, params: CorrectionParams, tracks: Tracks | None,
         scored_items = [scored_items[i] for i in sorted(pick)]
     candidates = {m: params.with_mode(m) for m in modes}
     cameras = _cameras(found) if "multiview" in candidates else {}
-    rays = {camera: camera.pixel_rays().astype(np.float32)
-            for camera in set(cameras.values())}
+    rays = _camera_rays(cameras)
     jobs = [(item, cameras.get(item.stem)) for item in scored_items]
     results = scheduler.map(_score_job, jobs,
                             shared=(tracks, candidates, options, size, strict, rays),
@@ -610,13 +611,11 @@ def _select_mode(found: Survey, params: CorrectionParams, tracks: Tracks | None,
                               if v.held_out) or "none scored")
     else:
         log.info("--mode auto chose %r", selection.chosen)
-    return replace_selection(params.with_mode(selection.chosen), record)
+    return _with_selection(params.with_mode(selection.chosen), record)
 
 
-def replace_selection(params: CorrectionParams, selection: dict) -> CorrectionParams:
+def _with_selection(params: CorrectionParams, selection: dict) -> CorrectionParams:
     """``params`` with its ``selection`` record replaced."""
-    import dataclasses
-
     return dataclasses.replace(params, selection=selection)
 
 
@@ -767,8 +766,7 @@ def correct_survey(survey: str | os.PathLike, model: str | os.PathLike | Correct
     if params.mode in ("attenuation", "multiview"):
         _warn_missing_ranges(found)
     cameras = _cameras(found) if params.mode == "multiview" else {}
-    rays = {camera: camera.pixel_rays().astype(np.float32)
-            for camera in set(cameras.values())}
+    rays = _camera_rays(cameras)
     todo = [(item, target, cameras.get(item.stem))
             for item, target in zip(found.items, targets, strict=True)
             if target not in journal.done]
@@ -873,10 +871,13 @@ def _cameras(found: Survey) -> dict:
     return {view.stem: view.camera for view in read_model(found.sfm)}
 
 
+def _camera_rays(cameras: dict) -> dict:
+    """Camera -> its float32 pixel rays, for the cameras of ``cameras`` (stem -> camera)."""
+    return {camera: camera.pixel_rays().astype(np.float32) for camera in set(cameras.values())}
+
+
 def _params_digest(params: CorrectionParams) -> str:
     """Digest of everything a correction depends on: the model file's bytes."""
-    import hashlib
-
     return hashlib.sha256(model_bytes(params)).hexdigest()
 
 
