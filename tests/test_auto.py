@@ -122,3 +122,18 @@ def test_jpeg_survey_is_corrected_into_jpegs_with_the_same_size_encoding_and_exi
         np.median(inp))
     with pytest.raises(ValueError, match="output_encoding"):
         correct_survey(survey, model, tmp_path / "o2", output_encoding="gamma")
+
+
+def test_strobe_lighting_from_varying_altitude_is_not_taken_for_exposure(sim_survey, tmp_path):
+    """The simulator's exposure is fixed while its altitude varies 1.4-3.3 m."""
+    import json
+
+    path = fit_survey(sim_survey.survey, mode="pixel", out=tmp_path / "m.npz")
+    exposure = load_model(path).exposure
+    params = json.loads((sim_survey.truth / "params.json").read_text())
+    altitude = {image["stem"]: image["altitude"] for image in params["images"]}
+    stems = list(exposure.gains)
+    log_gain = np.log([exposure.gain(s) for s in stems])
+    log_altitude = np.log([altitude[s] for s in stems])
+    assert exposure.spread < 1.3
+    assert abs(np.corrcoef(log_gain, log_altitude)[0, 1]) < 0.5

@@ -131,3 +131,16 @@ def test_choice_falls_back_to_exposure_only_when_nothing_beats_raw():
     assert choice.reasons["attenuation"].startswith("cannot be scored")
     with pytest.raises(ValueError, match="none"):
         choose_mode(raw, {"pixel": picks["pixel"]})
+
+
+
+def test_images_that_share_no_track_with_the_rest_keep_gain_one():
+    rng = np.random.default_rng(4)
+    point = np.concatenate([np.arange(0, 100), np.arange(0, 100),  # images 0, 1 linked
+                            np.arange(1000, 1030), np.arange(1000, 1030)])  # 2, 3 apart
+    image = np.repeat(np.arange(4), [100, 100, 30, 30])
+    gains = np.array([1.0, 2.0, 4.0, 8.0])
+    y = rng.uniform(0.05, 0.1, point.max() + 1)[point] * gains[image]
+    fit = fit_exposure(y[:, None] * np.ones(3), point, image, list("abcd"))
+    assert fit.gain("b") / fit.gain("a") == pytest.approx(2.0)
+    assert set(fit.unconstrained) == {"c", "d"} and fit.gain("c") == 1.0

@@ -148,10 +148,9 @@ def test_multiview_mode_end_to_end(sim_survey, tmp_path):
     from seacolour.survey import discover_survey, load_item
 
     survey = sim_survey.survey
-    # Without exposure normalisation (the simulator's exposure is fixed): with the default
-    # exposure="auto" the recovered b was 0.47/0.17/0.14 against the true 0.45/0.12/0.09.
-    path = fit_survey(survey, mode="multiview", out=tmp_path / "m.npz", grid=8, sample=None,
-                      exposure="off")
+    # With the default exposure="auto": the simulator's exposure is fixed, and the fitted
+    # gains must not take the altitude-dependent strobe lighting away from the model.
+    path = fit_survey(survey, mode="multiview", out=tmp_path / "m.npz", grid=8, sample=None)
     params = load_model(path)
     assert params.mode == "multiview" and params.fit is not None
     mv = params.multiview
@@ -173,7 +172,7 @@ def test_multiview_mode_end_to_end(sim_survey, tmp_path):
     index = {name: evaluate_survey(survey, folder)["inconsistency_index"]["mean"]
              for name, folder in (("multiview", tmp_path / "mv"),)}
     attenuation = fit_survey(survey, mode="attenuation", out=tmp_path / "a.npz", grid=8,
-                             sample=None, exposure="off")
+                             sample=None)
     correct_survey(survey, attenuation, tmp_path / "att")
     index["attenuation"] = evaluate_survey(survey, tmp_path / "att")["inconsistency_index"][
         "mean"]

@@ -103,9 +103,30 @@ def exposure_from_values(values: dict[str, float | None]) -> ExposureFit | None:
     return ExposureFit(_normalised(list(values), list(values.values())), "exif")
 
 
+def _largest_component(point: np.ndarray, image: np.ndarray, usable: np.ndarray,
+                       n_images: int) -> np.ndarray:
+    """Mask of the observations in the largest set of images linked by shared tracks.
+
+    Gains of images that share no track with the rest are not comparable with theirs: only
+    the largest connected part of the track graph is fitted, the rest keeps gain 1.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if not usable.any():
+        return usable
+    n_points = int(point.max()) + 1
+    graph = coo_matrix((np.ones(int(usable.sum())),
+                        (image[usable], n_images + point[usable])),
+                       shape=(n_images + n_points, n_images + n_points))
+    _, labels = connected_components(graph, directed=False)
+    largest = np.bincount(labels[image[usable]]).argmax()
+    return usable & (labels[image] == largest)
+
+
 def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
                  stems: list[str] | tuple[str, ...], *, covariates: np.ndarray | None = None,
-                 iterations: int = 5, huber: float = 0.1,
+                 frame_terms: tuple[int, ...] = (), iterations: int = 5, huber: float = 0.1,
                  min_observations: int = 10) -> ExposureFit:
     """Per-image gains from the luminance of SfM tracks seen in several images.
 
@@ -129,12 +150,21 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
         the water's attenuation: a strobe-lit frame taken from higher up is darker without
         any change of exposure) and the squared distance from the image centre
         (vignetting). Rows with a non-finite covariate are left out.
+    frame_terms : tuple of int
+        Covariates whose per-image mean the gains must not follow. A downward camera sees
+        most of a frame from about one altitude, so a gain and the range terms explain a
+        frame's brightness equally well: the data cannot tell auto-exposure from a
+        strobe-lit frame taken from higher up. The gains are constrained to be uncorrelated
+        over the images with the frames' mean of each listed covariate (e.g. log range and
+        range), which gives all range-related brightness to the lighting, where the range
+        modes model it. Exposure that happens to follow altitude is then not removed.
     iterations : int
         Reweighting rounds.
     huber : float
         Huber threshold on log-luminance residuals.
     min_observations : int
-        Images with fewer usable observations keep gain 1 (listed as unconstrained).
+        Images with fewer usable observations keep gain 1 (listed as unconstrained), and
+        so do images outside the largest set of images linked by shared tracks.
 
     Returns
     -------
@@ -175,6 +205,9 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
     per_point = np.bincount(point[usable], minlength=point.max() + 1 if len(point) else 0)
     usable &= per_point[point] >= 2
     per_image = np.bincount(image[usable], minlength=len(stems))
+    usable &= per_image[image] >= min_observations
+    usable &= _largest_component(point, image, usable, len(stems))
+    per_image = np.bincount(image[usable], minlength=len(stems))
     constrained = per_image >= min_observations
     loose = tuple(s for s, c in zip(stems, constrained, strict=True) if not c)
     if constrained.sum() < 2:
@@ -186,18 +219,30 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
     shared = extra[usable]
     shared = shared - shared.mean(axis=0)  # centred: the constant belongs to the points
     n_k = shared.shape[1]
+    # Constraint rows after the observations: the gauge (log gains sum to 0), then one per
+    # frame term (log gains orthogonal to the frames' mean of that covariate).
+    per_image_count = np.bincount(i_col, minlength=n_i).astype(np.float64)
+    constraints = [np.ones(n_i)]
+    for k in frame_terms:
+        frame_mean = np.bincount(i_col, shared[:, k], minlength=n_i) / per_image_count
+        frame_mean -= frame_mean.mean()
+        norm = np.linalg.norm(frame_mean)
+        if norm > 1e-9:
+            constraints.append(frame_mean / norm * np.sqrt(n_i))
+    n_c = len(constraints)
     rows = np.concatenate([np.arange(m), np.arange(m), np.repeat(np.arange(m), n_k),
-                           np.full(n_i, m)])
+                           np.repeat(m + np.arange(n_c), n_i)])
     cols = np.concatenate([p_col, n_p + i_col, np.tile(n_p + n_i + np.arange(n_k), m),
-                           n_p + np.arange(n_i)])
+                           np.tile(n_p + np.arange(n_i), n_c)])
+    # Strong enough to hold against m observation rows of weight <= 1.
+    constraint_data = np.concatenate(constraints) * np.sqrt(m)
     weights = np.ones(m)
     solution = np.zeros(n_p + n_i + n_k)
     for round_ in range(max(1, iterations)):
         w = np.sqrt(weights)
-        # The last row fixes the gauge: the log gains sum to 0 (geometric mean 1).
-        data = np.concatenate([w, w, (shared * w[:, None]).ravel(), np.ones(n_i)])
-        a = coo_matrix((data, (rows, cols)), shape=(m + 1, n_p + n_i + n_k)).tocsr()
-        rhs = np.concatenate([w * target, [0.0]])
+        data = np.concatenate([w, w, (shared * w[:, None]).ravel(), constraint_data])
+        a = coo_matrix((data, (rows, cols)), shape=(m + n_c, n_p + n_i + n_k)).tocsr()
+        rhs = np.concatenate([w * target, np.zeros(n_c)])
         solution = lsqr(a, rhs, atol=1e-10, btol=1e-10, iter_lim=20 * (n_p + n_i),
                         x0=solution)[0]
         residual = (target - solution[p_col] - solution[n_p + i_col]

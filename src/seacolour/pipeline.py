@@ -477,10 +477,12 @@ def _exposure(found: Survey, tracks: Tracks | None, source: str,
     if not values:
         return None
     extra = np.concatenate(extra)
-    if not np.isfinite(extra[:, :2]).any():
-        extra = extra[:, 2:]  # no range maps: vignetting only
+    ranged = bool(np.isfinite(extra[:, :2]).any())
+    if not ranged:
+        extra = extra[:, 2:]  # no range maps: lighting over the frame only
     fitted = fit_exposure(np.concatenate(values), np.concatenate(point),
-                          np.concatenate(image), stems, covariates=extra)
+                          np.concatenate(image), stems, covariates=extra,
+                          frame_terms=(0, 1) if ranged else ())
     if fitted.source == "none":
         return None
     log.info("exposure from %d correspondences: brightest/darkest frame %.2fx",
@@ -501,7 +503,7 @@ def _track_sample_job(items: Sequence[SurveyItem], tracks: Tracks,
                       options: ImageOptions | None, size: tuple[int, int], strict: bool
                       ) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
     """Raw box samples at the fit part of the tracks (the held-out part stays unseen), with
-    what else sets their brightness: log range, range, squared radius in the frame."""
+    what else sets their brightness: log range, range, and a quadratic over the frame."""
     out = []
     for item in items:
         loaded = _load(item, options, size, strict)
@@ -516,9 +518,9 @@ def _track_sample_job(items: Sequence[SurveyItem], tracks: Tracks,
         else:
             d = sample_box(ranges[..., None], uv)[0][:, 0]
         centre = np.array([size[1], size[0]]) / 2.0
-        r2 = (((uv - centre) / centre.max()) ** 2).sum(axis=1)
+        x, y = ((uv - centre) / centre.max()).T
         with np.errstate(invalid="ignore", divide="ignore"):
-            covariates = np.column_stack([np.log(d), d, r2])
+            covariates = np.column_stack([np.log(d), d, x, y, x * x, y * y, x * y])
         out.append((item.stem, obs[inside], values[inside], covariates[inside]))
     return out
 
