@@ -137,3 +137,23 @@ def test_strobe_lighting_from_varying_altitude_is_not_taken_for_exposure(sim_sur
     log_altitude = np.log([altitude[s] for s in stems])
     assert exposure.spread < 1.3
     assert abs(np.corrcoef(log_gain, log_altitude)[0, 1]) < 0.5
+
+
+def test_a_range_map_that_disagrees_with_its_points_stays_out_of_the_range_fit(
+        sim_survey, tmp_path, monkeypatch, caplog):
+    from seacolour.ranges import MeshRanges, compute_ranges
+
+    root = tmp_path / "survey"
+    shutil.copytree(sim_survey.survey, root, ignore=shutil.ignore_patterns("ranges"))
+    original = MeshRanges.range_map_by
+
+    def perturbed(self, view):
+        ranges, fell_back = original(self, view)
+        return (1.3 * ranges if view.name == "img_0007.png" else ranges), fell_back
+
+    monkeypatch.setattr(MeshRanges, "range_map_by", perturbed)
+    compute_ranges(root)
+    with caplog.at_level(logging.WARNING):
+        params = load_model(fit_survey(root, mode="attenuation", out=tmp_path / "m.npz"))
+    assert params.samples["images"] == 24 and params.samples["images_with_range"] == 23
+    assert "left out of the range statistics: img_0007 (30%)" in caplog.text

@@ -144,3 +144,23 @@ def test_images_that_share_no_track_with_the_rest_keep_gain_one():
     fit = fit_exposure(y[:, None] * np.ones(3), point, image, list("abcd"))
     assert fit.gain("b") / fit.gain("a") == pytest.approx(2.0)
     assert set(fit.unconstrained) == {"c", "d"} and fit.gain("c") == 1.0
+
+
+@pytest.mark.parametrize(("power", "constrained"), [(2.5, True), (0.3, False)])
+def test_lighting_that_follows_range_keeps_gains_off_the_frames_range(power, constrained):
+    """Strobe-like (d^-2.5) or sun-like (d^-0.3) lighting, frames from 1.5-3.5 m, fixed
+    exposure: the fall-off is measured, and only strobe-like lighting gets the constraint."""
+    rng = np.random.default_rng(3)
+    n_images, per_image = 30, 200
+    altitude = rng.uniform(1.5, 3.5, n_images)
+    point = np.concatenate([np.arange(i * 100, i * 100 + per_image) for i in range(n_images)])
+    image = np.repeat(np.arange(n_images), per_image)
+    d = altitude[image] * rng.uniform(0.9, 1.2, len(point))
+    reflectance = rng.uniform(0.2, 0.8, point.max() + 1)
+    y = 0.5 * reflectance[point] * d ** -power * np.exp(rng.normal(0, 0.01, len(d)))
+    fit = fit_exposure(y[:, None] * np.ones(3), point, image,
+                       [f"i{k}" for k in range(n_images)],
+                       covariates=np.column_stack([np.log(d), d]), range_terms=(0, 1))
+    assert fit.range_power == pytest.approx(power, abs=0.3)
+    assert fit.range_constrained is constrained
+    assert fit.spread < 1.05  # the exposure is fixed

@@ -845,7 +845,10 @@ def inspect(
         gains = exposure["gains"]
         lines.append(f"exposure ({exposure['source']}): {len(gains)} images, brightest/darkest "
                      f"{exposure['spread']:.2f}x"
-                     + (f", residual {exposure['residual']:.3f} (log)"
+                     + (f", residual {exposure['residual']:.3f} (log); brightness falls "
+                        f"with range as d^-{exposure.get('range_power', 0):.1f}"
+                        + (" (lighting follows range: gains kept uncorrelated with the "
+                           "frames' range)" if exposure.get("range_constrained") else "")
                         if exposure["source"] == "correspondences" else ""))
     survey = summary["survey"]
     if survey:

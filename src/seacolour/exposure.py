@@ -26,6 +26,15 @@ __all__ = ["ExposureFit", "exposure_from_values", "fit_exposure"]
 
 _DARK = 2.0 / 255.0  # below: log luminance is mostly noise and quantisation
 _BRIGHT = 0.98  # above, in any channel: clipped, the ratio is wrong
+RANGE_POWER = 1.75
+"""Fall-off with range, as the power ``p`` of an equivalent ``d**-p``, above which lighting
+counts as following range and per-image gains are kept uncorrelated with the frames' range.
+Camera-mounted strobes fall off about as the inverse square or faster (``p >= 2``, more with
+the attenuation on the light's path: 3.3 measured on the simulator); sunlight only with the
+water's attenuation along the view (``p`` about ``b * d``: 1.4 measured on the sunlit,
+shallow whitepoint-rov set). 1.75 lies between, nearer the strobes: taking strobe lighting
+for exposure would remove the very signal the range modes fit, a worse error than leaving
+some exposure drift in a sunlit survey."""
 
 
 @dataclass(frozen=True)
@@ -45,6 +54,14 @@ class ExposureFit:
         Robust spread of the log-luminance residuals (correspondences only; 0 otherwise).
     unconstrained : tuple of str
         Images without enough observations to fit a gain (kept at 1).
+    range_effect : float
+        How much brighter the range terms predict the nearest (5th percentile) surfaces than
+        the farthest (95th), as a ratio (1: range does not set brightness).
+    range_power : float
+        ``range_effect`` as the power ``p`` of an equivalent ``d**-p`` fall-off.
+    range_constrained : bool
+        The gains were kept uncorrelated with the frames' mean range (``range_power`` above
+        ``RANGE_POWER``: lighting follows range).
     """
 
     gains: dict[str, float] = field(default_factory=dict)
@@ -52,6 +69,9 @@ class ExposureFit:
     observations: int = 0
     residual: float = 0.0
     unconstrained: tuple[str, ...] = ()
+    range_effect: float = 1.0
+    range_constrained: bool = False
+    range_power: float = 0.0
 
     def gain(self, stem: str) -> float:
         """The factor of image ``stem`` (1 when unknown)."""
@@ -68,7 +88,9 @@ class ExposureFit:
     def to_dict(self) -> dict:
         return {"source": self.source, "gains": dict(self.gains),
                 "observations": self.observations, "residual": self.residual,
-                "unconstrained": list(self.unconstrained)}
+                "unconstrained": list(self.unconstrained),
+                "range_effect": self.range_effect, "range_constrained": self.range_constrained,
+                "range_power": self.range_power}
 
     @classmethod
     def from_dict(cls, data: dict) -> ExposureFit:
@@ -77,7 +99,9 @@ class ExposureFit:
             raise ValueError("exposure gains must be finite and positive")
         return cls(gains, str(data.get("source", "none")), int(data.get("observations", 0)),
                    float(data.get("residual", 0.0)),
-                   tuple(str(s) for s in data.get("unconstrained", ())))
+                   tuple(str(s) for s in data.get("unconstrained", ())),
+                   float(data.get("range_effect", 1.0)), bool(data.get("range_constrained")),
+                   float(data.get("range_power", 0.0)))
 
 
 def _normalised(stems, values) -> dict[str, float]:
@@ -126,7 +150,8 @@ def _largest_component(point: np.ndarray, image: np.ndarray, usable: np.ndarray,
 
 def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
                  stems: list[str] | tuple[str, ...], *, covariates: np.ndarray | None = None,
-                 frame_terms: tuple[int, ...] = (), iterations: int = 5, huber: float = 0.1,
+                 range_terms: tuple[int, ...] = (), strobe_terms: tuple[int, ...] = (),
+                 iterations: int = 5, huber: float = 0.1,
                  min_observations: int = 10) -> ExposureFit:
     """Per-image gains from the luminance of SfM tracks seen in several images.
 
@@ -150,14 +175,21 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
         the water's attenuation: a strobe-lit frame taken from higher up is darker without
         any change of exposure) and the squared distance from the image centre
         (vignetting). Rows with a non-finite covariate are left out.
-    frame_terms : tuple of int
-        Covariates whose per-image mean the gains must not follow. A downward camera sees
-        most of a frame from about one altitude, so a gain and the range terms explain a
-        frame's brightness equally well: the data cannot tell auto-exposure from a
-        strobe-lit frame taken from higher up. The gains are constrained to be uncorrelated
-        over the images with the frames' mean of each listed covariate (e.g. log range and
-        range), which gives all range-related brightness to the lighting, where the range
-        modes model it. Exposure that happens to follow altitude is then not removed.
+    range_terms : tuple of int
+        Covariates that are functions of the range. A downward camera sees most of a frame
+        from about one altitude, so a gain and the range terms explain a frame's brightness
+        about equally well: the data cannot tell auto-exposure from a strobe-lit frame
+        taken from higher up. When the range terms predict a fall-off steeper than
+        ``d**-RANGE_POWER`` (5th to 95th percentile of the survey; lighting that follows
+        range: strobes), the fit is redone with the gains constrained to be
+        uncorrelated over the images with the frames' mean of each range term, which gives
+        all range-related brightness to the lighting, where the range modes model it.
+        Sunlit scenes, where range hardly sets brightness, keep the unconstrained gains.
+        The first range term must be the log range.
+    strobe_terms : tuple of int
+        Covariates used only when lighting follows range (e.g. the asymmetric part of a
+        quadratic over the frame: strobes mounted off the camera's axis light the frame
+        unevenly, where sunlight and lens vignetting are radial).
     iterations : int
         Reweighting rounds.
     huber : float
@@ -183,9 +215,6 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
     >>> round(fit.gain("b") / fit.gain("a"), 3), round(fit.gain("c") / fit.gain("a"), 3)
     (2.0, 0.5)
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.linalg import lsqr
-
     values = np.asarray(values, dtype=np.float64)
     point = np.asarray(point, dtype=np.int64)
     image = np.asarray(image, dtype=np.int64)
@@ -214,13 +243,57 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
         return ExposureFit({s: 1.0 for s in stems}, "none", 0, 0.0, tuple(stems))
     p_ids, p_col = np.unique(point[usable], return_inverse=True)
     i_ids, i_col = np.unique(image[usable], return_inverse=True)
-    n_p, n_i, m = len(p_ids), len(i_ids), int(usable.sum())
+    n_p, n_i = len(p_ids), len(i_ids)
     target = np.log(y[usable])
     shared = extra[usable]
     shared = shared - shared.mean(axis=0)  # centred: the constant belongs to the points
-    n_k = shared.shape[1]
-    # Constraint rows after the observations: the gauge (log gains sum to 0), then one per
-    # frame term (log gains orthogonal to the frames' mean of that covariate).
+    plain = [k for k in range(shared.shape[1]) if k not in strobe_terms]
+    solution, residual = _solve(target, p_col, i_col, n_p, n_i, shared[:, plain], (),
+                                iterations, huber)
+    effect, power = _range_effect(shared[:, plain], solution[n_p + n_i:],
+                                  tuple(plain.index(k) for k in range_terms))
+    constrained = bool(range_terms) and power > RANGE_POWER
+    if constrained:
+        solution, residual = _solve(target, p_col, i_col, n_p, n_i, shared, range_terms,
+                                    iterations, huber)
+    log_gain = solution[n_p:n_p + n_i]
+    log_gain -= log_gain.mean()
+    gains = {s: 1.0 for s in stems}
+    for index, value in zip(i_ids, log_gain, strict=True):
+        gains[stems[index]] = float(np.exp(value))
+    scale = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
+    return ExposureFit(gains, "correspondences", len(target), scale, loose,
+                       float(np.exp(effect)), constrained, float(power))
+
+
+def _range_effect(shared: np.ndarray, coefficients: np.ndarray, terms: tuple[int, ...]
+                  ) -> tuple[float, float]:
+    """How strongly the range terms set brightness: the spread (5th to 95th percentile, log
+    units) of the brightness they predict, and that spread over the spread of log range
+    (the first term), i.e. the power ``p`` of an equivalent ``d**-p`` fall-off."""
+    if not terms:
+        return 0.0, 0.0
+    terms = list(terms)
+    contribution = shared[:, terms] @ coefficients[terms]
+    low, high = np.percentile(contribution, [5, 95])
+    near, far = np.percentile(shared[:, terms[0]], [5, 95])
+    effect = float(high - low)
+    return effect, effect / max(float(far - near), 1e-6)
+
+
+def _solve(target: np.ndarray, p_col: np.ndarray, i_col: np.ndarray, n_p: int, n_i: int,
+           shared: np.ndarray, frame_terms: tuple[int, ...], iterations: int, huber: float
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Robust sparse least squares of ``target = R[p] + g[i] + shared @ coef``.
+
+    Constraint rows after the observations: the gauge (log gains sum to 0), then one per
+    frame term (log gains orthogonal over the images to the frames' mean of that term).
+    Returns the solution ``[R, g, coef]`` and the residuals.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.linalg import lsqr
+
+    m, n_k = len(target), shared.shape[1]
     per_image_count = np.bincount(i_col, minlength=n_i).astype(np.float64)
     constraints = [np.ones(n_i)]
     for k in frame_terms:
@@ -238,6 +311,7 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
     constraint_data = np.concatenate(constraints) * np.sqrt(m)
     weights = np.ones(m)
     solution = np.zeros(n_p + n_i + n_k)
+    residual = target
     for round_ in range(max(1, iterations)):
         w = np.sqrt(weights)
         data = np.concatenate([w, w, (shared * w[:, None]).ravel(), constraint_data])
@@ -255,10 +329,4 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
             # and fish pull every gain along a chain of frames; a redescending one does not.
             scale = max(1.4826 * float(np.median(size)), 1e-4)
             weights = np.clip(1.0 - (size / (4.685 * scale)) ** 2, 0.0, None) ** 2
-    log_gain = solution[n_p:n_p + n_i]
-    log_gain -= log_gain.mean()
-    gains = {s: 1.0 for s in stems}
-    for index, value in zip(i_ids, log_gain, strict=True):
-        gains[stems[index]] = float(np.exp(value))
-    scale = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
-    return ExposureFit(gains, "correspondences", m, scale, loose)
+    return solution, residual

@@ -371,7 +371,10 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
     size = _image_size(found.items, options, strict)
     tracks = _survey_tracks(found, seed, needed=mode == "auto" or exposure == "tracks")
     gains = _exposure(found, tracks, exposure, options, size, scheduler, strict, progress)
-    items = sample_items(found.items, sample, seed)
+    from seacolour.ranges import read_ranges_summary
+
+    summary = read_ranges_summary(found.root)
+    items = _without_suspect_ranges(sample_items(found.items, sample, seed), summary)
     has_ranges = bool(found.items) and len(found.without_range) < len(found.items)
     not_applicable = _not_applicable(found, has_ranges, tracks) if mode == "auto" else {}
     wants_mv = mode == "multiview" or (mode == "auto" and "multiview" not in not_applicable)
@@ -404,9 +407,6 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
             if mode != "auto":
                 raise SurveyError(f"{found.root}: {exc}") from None
             not_applicable["multiview"] = f"calibration failed: {exc}"
-    from seacolour.ranges import read_ranges_summary
-
-    summary = read_ranges_summary(found.root)
     # Range maps supplied with the survey are metres by the contract.
     units = "metres" if summary is None or summary.get("units") == "metres" else "model units"
     description = {"root": str(found.root.resolve()), "images": len(found.items),
@@ -424,6 +424,21 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
         params = _select_mode(found, params, tracks, not_applicable, options, size,
                               scheduler, strict, seed, progress)
     return params, save_model(path, params)
+
+
+def _without_suspect_ranges(items: list[SurveyItem], summary: dict | None
+                            ) -> list[SurveyItem]:
+    """Items whose range map disagrees with its SfM points (``ranges.json`` ``suspect``)
+    enter the statistics without it: a wrong range map would bend every range fit."""
+    suspect = set((summary or {}).get("suspect") or [])
+    dropped = [item.stem for item in items if item.stem in suspect and item.range is not None]
+    if dropped:
+        residual = (summary or {}).get("point_residual") or {}
+        log.warning("fit: %d range maps disagree with the SfM points they see and are left "
+                    "out of the range statistics: %s", len(dropped),
+                    ", ".join(f"{s} ({100 * (residual.get(s) or 0):.0f}%)" for s in dropped))
+    return [dataclasses.replace(item, range=None) if item.stem in dropped else item
+            for item in items]
 
 
 def _survey_tracks(found: Survey, seed: int, needed: bool) -> Tracks | None:
@@ -479,14 +494,17 @@ def _exposure(found: Survey, tracks: Tracks | None, source: str,
     extra = np.concatenate(extra)
     ranged = bool(np.isfinite(extra[:, :2]).any())
     if not ranged:
-        extra = extra[:, 2:]  # no range maps: lighting over the frame only
+        extra = extra[:, 2:3]  # no range maps: radial vignetting only
     fitted = fit_exposure(np.concatenate(values), np.concatenate(point),
                           np.concatenate(image), stems, covariates=extra,
-                          frame_terms=(0, 1) if ranged else ())
+                          range_terms=(0, 1) if ranged else (),
+                          strobe_terms=(3, 4, 5, 6) if ranged else ())
     if fitted.source == "none":
         return None
-    log.info("exposure from %d correspondences: brightest/darkest frame %.2fx",
-             fitted.observations, fitted.spread)
+    log.info("exposure from %d correspondences: brightest/darkest frame %.2fx; brightness "
+             "falls with range as d^-%.1f%s", fitted.observations, fitted.spread,
+             fitted.range_power, " (lighting follows range: gains kept uncorrelated with "
+             "the frames' range)" if fitted.range_constrained else "")
     return fitted
 
 
@@ -503,7 +521,7 @@ def _track_sample_job(items: Sequence[SurveyItem], tracks: Tracks,
                       options: ImageOptions | None, size: tuple[int, int], strict: bool
                       ) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
     """Raw box samples at the fit part of the tracks (the held-out part stays unseen), with
-    what else sets their brightness: log range, range, and a quadratic over the frame."""
+    what else sets their brightness: log range, range, a quadratic over the frame."""
     out = []
     for item in items:
         loaded = _load(item, options, size, strict)
@@ -519,8 +537,11 @@ def _track_sample_job(items: Sequence[SurveyItem], tracks: Tracks,
             d = sample_box(ranges[..., None], uv)[0][:, 0]
         centre = np.array([size[1], size[0]]) / 2.0
         x, y = ((uv - centre) / centre.max()).T
+        # log range, range, radial vignetting; then the rest of a quadratic over the frame,
+        # for strobe lighting only (exposure.fit_exposure's strobe_terms)
         with np.errstate(invalid="ignore", divide="ignore"):
-            covariates = np.column_stack([np.log(d), d, x, y, x * x, y * y, x * y])
+            covariates = np.column_stack([np.log(d), d, x * x + y * y, x, y, x * y,
+                                          x * x - y * y])
         out.append((item.stem, obs[inside], values[inside], covariates[inside]))
     return out
 
