@@ -157,3 +157,26 @@ def test_a_range_map_that_disagrees_with_its_points_stays_out_of_the_range_fit(
         params = load_model(fit_survey(root, mode="attenuation", out=tmp_path / "m.npz"))
     assert params.samples["images"] == 24 and params.samples["images_with_range"] == 23
     assert "left out of the range statistics: img_0007 (30%)" in caplog.text
+
+
+def test_natural_target_keeps_the_level_and_clips_almost_nothing(sim_survey, tmp_path):
+    """Default target: the survey's own level, each mode the contrast of its own result."""
+    from seacolour.correct import correct_image
+    from seacolour.survey import discover_survey, load_item
+
+    params = load_model(fit_survey(sim_survey.survey, mode="attenuation",
+                                   out=tmp_path / "m.npz"))
+    assert params.natural
+    level = float(np.mean(params.global_mean))
+    assert params.target_mean == pytest.approx(level)
+    mean, std = params.mode_target()
+    # the lighting removed, less contrast is left than the raw survey's
+    assert std < params.with_mode("greyworld").mode_target()[1]
+    black, means = [], []
+    for item in discover_survey(sim_survey.survey).items[::4]:
+        image, ranges = load_item(item)
+        out = correct_image(image, ranges, params, gain=params.gain(item.stem))
+        black.append(float((out <= 0).mean()))
+        means.append(float(out.mean()))
+    assert np.mean(black) < 0.01 and max(black) < 0.03  # 15% with the raw contrast
+    assert np.mean(means) == pytest.approx(level, rel=0.15)

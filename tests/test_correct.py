@@ -129,8 +129,9 @@ def test_attenuation_mode_removes_range_dependence(survey, grid):
 
 def test_unknown_range_uses_pixel_grey_world(survey):
     images, ranges, stats = survey
-    att = correction_params(stats, "attenuation")
-    pix = correction_params(stats, "pixel")
+    # one target for both: the fallback is Eq. 15 with the mode's own target
+    att = correction_params(stats, "attenuation", target_mean=0.5, target_std=0.16)
+    pix = correction_params(stats, "pixel", target_mean=0.5, target_std=0.16)
     image = images[0]
     partial = ranges[0].copy()
     partial[:3] = np.nan
@@ -144,13 +145,14 @@ def test_unknown_range_uses_pixel_grey_world(survey):
 
 def test_fallback_cells_use_pixel_grey_world(survey):
     images, ranges, stats = survey
-    att = correction_params(stats, "attenuation")
+    att = correction_params(stats, "attenuation", target_mean=0.5, target_std=0.16)
     reason = att.fit.reason.copy()
     reason[2:4, 5:7, 1] = 1
     params = dataclasses.replace(att, fit=dataclasses.replace(att.fit, reason=reason))
     assert (params.reason[2:4, 5:7, 1] == 1).all()
     out = correct_image(images[1], ranges[1], params)
-    ref = correct_image(images[1], None, correction_params(stats, "pixel"))
+    ref = correct_image(images[1], None, correction_params(stats, "pixel", target_mean=0.5,
+                                                           target_std=0.16))
     assert_array_equal(out[2:4, 5:7, 1], ref[2:4, 5:7, 1])
     assert_array_equal(out[..., 0], correct_image(images[1], ranges[1], att)[..., 0])
 

@@ -70,7 +70,7 @@ def test_round_trip(tmp_path, stats, mode):
     assert header["format"] == FORMAT == "seacolour-model" and header["version"] == VERSION
     assert header["package_version"] == seacolour.__version__
     assert header["image_size"] == {"height": 6, "width": 10}
-    assert header["target"] == {"mean": 0.45, "std": 0.12}
+    assert header["target"] == {"mean": 0.45, "std": 0.12, "natural": False}
     assert set(header["arrays"]) == set(files) - {"header"}
     if mode == "attenuation":
         assert header["bin_edges"] == EDGES.tolist() and header["grid"] == 2

@@ -233,5 +233,33 @@ def test_reflectance_image_inverts_the_model_on_a_tilted_plane(true_rig):
     np.testing.assert_allclose(refl, 0.3, rtol=2e-3)
     holes = ranges.astype(np.float32)
     holes[10, 10] = np.nan
-    assert np.isnan(reflectance_image(image.astype(np.float32), holes,
-                                      rays.astype(np.float32), fit)[10, 9:12]).all()
+    with_hole = reflectance_image(image.astype(np.float32), holes, rays.astype(np.float32),
+                                  fit)
+    # the hole has no reflectance; its neighbours keep their (smoothed) normals
+    assert np.isnan(with_hole[10, 10]).all() and np.isfinite(with_hole[10, [9, 11]]).all()
+    np.testing.assert_allclose(with_hole[10, [9, 11]], 0.3, rtol=2e-3)
+
+
+def test_normals_of_a_faceted_range_map_do_not_jump_at_the_facets():
+    """A ridged surface of 12-pixel planar facets: pixel-by-pixel normals jump at each
+    ridge, which the correction would print into the image; the smoothed ones turn slowly."""
+    from seacolour.multiview import smooth_normals
+
+    h, w = 480, 640  # smoothing: 1% of 640 px, half a facet
+    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = np.dstack([(jj - w / 2) / 150.0, (ii - h / 2) / 150.0, np.ones((h, w))])
+    rays /= np.linalg.norm(rays, axis=2, keepdims=True)
+    # depth z(x) a triangle wave of 12-pixel facets (slopes +-0.3), seen from above
+    x = rays[..., 0] / rays[..., 2]
+    z = 2.0 + 0.3 * np.abs(((x * 150.0 / 12.0) % 2.0) - 1.0) * 12.0 / 150.0
+    ranges = (z / rays[..., 2]).astype(np.float32)
+
+    def jump(normals):
+        return np.degrees(np.arccos(np.clip((normals[:, 1:] * normals[:, :-1]).sum(axis=2),
+                                            -1, 1)))[10:-10, 10:-10].max()
+
+    sharp = smooth_normals(ranges, rays.astype(np.float32), share=0.0)
+    smooth = smooth_normals(ranges, rays.astype(np.float32))
+    assert jump(sharp) > 5.0
+    assert jump(smooth) < 0.25 * jump(sharp)
+    assert (smooth[..., 2] < 0).all()  # facing the camera

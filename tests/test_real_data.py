@@ -39,6 +39,11 @@ def test_whitepoint_sfm_then_run_with_defaults(tmp_path):
     # held-out correspondences: below the raw images; image structure kept
     assert chosen["held_out_index"]["mean"] < metrics["raw"]["held_out_index"]["mean"]
     assert chosen["structure_kept"] >= 0.85
+    # the assumptions that do not hold, said with their numbers
+    from seacolour.model import load_model
+
+    notes = " ".join(load_model(tmp_path / "run" / "model.npz").survey["assumptions"])
+    assert "only 20 images per pixel" in notes and "no strobes?" in notes
     # JPEG in, JPEG out: same names, size and 8-bit sRGB encoding
     for source in sorted((survey / "images").iterdir()):
         out = tmp_path / "run" / "images" / source.name

@@ -80,6 +80,9 @@ class CorrectionParams:
     selection : dict, optional
         How ``--mode auto`` chose the mode: every candidate's held-out scores, and why others
         were not applicable (see :func:`seacolour.pipeline.fit_survey`).
+    natural : bool
+        ``target_std`` was not given: each mode keeps the contrast its own corrected images
+        have (:meth:`mode_target`), at the level ``target_mean``.
 
     Attributes
     ----------
@@ -105,6 +108,7 @@ class CorrectionParams:
     survey: dict = field(default_factory=dict)
     exposure: ExposureFit | None = None
     selection: dict = field(default_factory=dict)
+    natural: bool = False
     a_star: np.ndarray | None = field(init=False, default=None, repr=False)
     b: np.ndarray | None = field(init=False, default=None, repr=False)
     c: np.ndarray | None = field(init=False, default=None, repr=False)
@@ -190,6 +194,32 @@ class CorrectionParams:
         """Reason name -> number of (cell, channel) fits; empty without a fit."""
         return dict(self.fit.diagnostics) if self.fit is not None else {}
 
+    def mode_target(self) -> tuple[float, float]:
+        """The mean and standard deviation this mode maps every channel to.
+
+        The given target, or with ``natural`` the survey's level ``target_mean`` and the
+        relative contrast of this mode's own corrected images: ``target_std`` for
+        ``none``/``greyworld`` (the survey's, :func:`seacolour.fit.natural_target`); for the
+        modes that remove the lighting, the contrast of what is left, which the survey's
+        overall contrast overstates (it holds the lighting's variation too, and mapping to
+        it clipped 15% of a simulated survey's pixels to black): the median per-pixel
+        ``std / mean`` (``pixel``), the median reflectance spread ``sigma_R`` of the fitted
+        cells (``attenuation``, Eq. 22: in units of the mean), the reflectances' ``std /
+        mean`` (``multiview``).
+        """
+        if not self.natural or self.mode in ("none", "greyworld"):
+            return self.target_mean, self.target_std
+        if self.mode == "pixel":
+            ratio = np.median(self.pixel_std / np.maximum(self.pixel_mean, STD_FLOOR))
+        elif self.mode == "attenuation":
+            fitted = self.fit.reason == 0
+            ratio = np.median(self.fit.sigma_r[fitted]) if fitted.any() else np.median(
+                self.pixel_std / np.maximum(self.pixel_mean, STD_FLOOR))
+        else:
+            mv = self.multiview
+            ratio = np.mean(mv.reflectance_std / np.maximum(mv.reflectance_mean, STD_FLOOR))
+        return self.target_mean, float(min(max(self.target_mean * ratio, STD_FLOOR), 0.5))
+
     def gain(self, stem: str) -> float:
         """Exposure factor of image ``stem`` (1 without exposures or for an unknown stem)."""
         return 1.0 if self.exposure is None else self.exposure.gain(stem)
@@ -206,7 +236,7 @@ class CorrectionParams:
             global_std=self.global_std, pixel_mean=self.pixel_mean, pixel_std=self.pixel_std,
             fit=self.fit, multiview=self.multiview,
             samples=self.samples, survey=self.survey, exposure=self.exposure,
-            selection=self.selection)
+            selection=self.selection, natural=self.natural)
 
 
 def _summary(values: np.ndarray) -> dict:
@@ -261,6 +291,7 @@ def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     g_mean, g_std = global_moments(stats)
     natural = natural_target(g_mean, g_std)
+    is_natural = target_std is None
     target_mean = natural[0] if target_mean is None else target_mean
     target_std = natural[1] if target_std is None else target_std
     check_target(target_mean, target_std)
@@ -285,7 +316,8 @@ def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
         mode=mode, target_mean=target_mean, target_std=target_std, height=stats.height,
         width=stats.width, global_mean=g_mean, global_std=g_std,
         pixel_mean=p_mean.astype(np.float32), pixel_std=p_std.astype(np.float32), fit=fit,
-        multiview=multiview, samples=samples, survey=dict(survey or {}), exposure=exposure)
+        multiview=multiview, samples=samples, survey=dict(survey or {}), exposure=exposure,
+        natural=is_natural)
 
 
 SPREAD_RATIO = 0.25
@@ -396,9 +428,9 @@ def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: Correcti
         raise ValueError(f"image must be float32 (or float64), got dtype {image.dtype}")
     if ranges is not None:
         ranges = check_ranges("ranges", ranges, h, w)
-    mu_y, sigma_y = check_target(
-        params.target_mean if target_mean is None else target_mean,
-        params.target_std if target_std is None else target_std)
+    mode_mean, mode_std = params.mode_target()
+    mu_y, sigma_y = check_target(mode_mean if target_mean is None else target_mean,
+                                 mode_std if target_std is None else target_std)
     if not (isinstance(gain, (int, float, np.floating)) and math.isfinite(gain) and gain > 0):
         raise ValueError(f"gain must be a finite number > 0, got {gain!r}")
     image = np.ascontiguousarray(image)

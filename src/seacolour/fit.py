@@ -87,7 +87,8 @@ def natural_target(global_mean: np.ndarray, global_std: np.ndarray) -> tuple[flo
     its mean relative contrast, ``sigma_y = mu_y * mean_c(sigma_c / mu_c)``: grey world then
     balances the colour while each channel's map ``m I + n`` stays close to a pure gain
     (``n = 0`` for a channel whose contrast is the mean one), so the corrected images keep
-    the exposure and contrast they were taken with.
+    the exposure and contrast they were taken with. (Modes that remove the lighting keep the
+    contrast of what is left instead: :meth:`seacolour.correct.CorrectionParams.mode_target`.)
 
     Examples
     --------

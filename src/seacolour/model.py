@@ -89,7 +89,8 @@ def model_bytes(params: CorrectionParams, *, survey: dict | None = None) -> byte
         "version": VERSION,
         "package_version": seacolour.__version__,
         "mode": params.mode,
-        "target": {"mean": params.target_mean, "std": params.target_std},
+        "target": {"mean": params.target_mean, "std": params.target_std,
+                   "natural": params.natural},
         "image_size": {"height": params.height, "width": params.width},
         "grid": params.grid,
         "bin_edges": None if fit is None else [float(e) for e in fit.edges],
@@ -264,7 +265,7 @@ def _params_from(header: dict, arrays: dict[str, np.ndarray]) -> CorrectionParam
         samples=dict(header.get("samples") or {}), survey=dict(header.get("survey") or {}),
         exposure=(None if header.get("exposure") is None
                   else ExposureFit.from_dict(dict(header["exposure"]))),
-        selection=dict(header.get("selection") or {}))
+        selection=dict(header.get("selection") or {}), natural=bool(target.get("natural")))
 
 
 def model_summary(params: CorrectionParams) -> dict:

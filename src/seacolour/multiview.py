@@ -653,49 +653,25 @@ def _point(ranges, rays, v, u, out):
 
 
 @njit(cache=True, nogil=True)
-def _reflectance_kernel(image, ranges, rays, log_a, b, back, kappa, positions, axes, p,
-                        min_cos, out):
-    """Per pixel: surface point and normal (central differences of the range map's points,
-    one-sided at the border, as numpy.gradient), the model's gain, the reflectance."""
+def _reflectance_kernel(image, ranges, normals, rays, log_a, b, back, kappa, positions, axes,
+                        p, min_cos, out):
+    """Per pixel: surface point (from ``ranges``), its unit normal (``normals``, facing the
+    camera; NaN where unknown), the model's gain, the reflectance."""
     h, w, _ = image.shape
     x = np.empty(3)
-    xa = np.empty(3)
-    xb = np.empty(3)
-    du = np.empty(3)
-    dv = np.empty(3)
     n = np.empty(3)
     weight = np.empty(positions.shape[0])
     reach = np.empty(positions.shape[0])
     for v in range(h):
         for u in range(w):
             d = ranges[v, u]
-            ua, ub = max(u - 1, 0), min(u + 1, w - 1)
-            va, vb = max(v - 1, 0), min(v + 1, h - 1)
-            if not (d > 0) or not (ranges[v, ua] > 0) or not (ranges[v, ub] > 0) \
-                    or not (ranges[va, u] > 0) or not (ranges[vb, u] > 0):
+            if not (d > 0) or not (normals[v, u, 0] == normals[v, u, 0]):
                 for ch in range(3):
                     out[v, u, ch] = np.nan
                 continue
             _point(ranges, rays, v, u, x)
-            _point(ranges, rays, v, ua, xa)
-            _point(ranges, rays, v, ub, xb)
             for k in range(3):
-                du[k] = (xb[k] - xa[k]) / (ub - ua)
-            _point(ranges, rays, va, u, xa)
-            _point(ranges, rays, vb, u, xb)
-            for k in range(3):
-                dv[k] = (xb[k] - xa[k]) / (vb - va)
-            n[0] = du[1] * dv[2] - du[2] * dv[1]
-            n[1] = du[2] * dv[0] - du[0] * dv[2]
-            n[2] = du[0] * dv[1] - du[1] * dv[0]
-            norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
-            if not (norm > 0):
-                for ch in range(3):
-                    out[v, u, ch] = np.nan
-                continue
-            sign = -1.0 if n[0] * x[0] + n[1] * x[1] + n[2] * x[2] > 0 else 1.0
-            for k in range(3):
-                n[k] *= sign / norm
+                n[k] = normals[v, u, k]
             # Geometry of each strobe once (it does not depend on the channel).
             _strobe_light(x, n, positions, axes, p, min_cos, weight, reach)
             scatter = 1.0 - math.exp(-kappa * d)
@@ -706,6 +682,52 @@ def _reflectance_kernel(image, ranges, rays, log_a, b, back, kappa, positions, a
                     gain += weight[s] * math.exp(log_a[v, u, ch] - b[ch] * (reach[s] + d))
                 signal = image[v, u, ch] - back[ch] * scatter
                 out[v, u, ch] = signal / gain if gain > 0 else np.nan
+
+
+NORMAL_SMOOTHING = 0.01
+"""Gaussian smoothing of the surface's tangents before the normals are taken, as a share of
+the image's longer side: a mesh's triangles are larger than a pixel, and normals taken
+pixel by pixel from its ray-cast range map jump at every edge, so dividing out the
+Lambertian term printed the triangles into the image as bright and dark facets."""
+
+
+def smooth_normals(ranges: np.ndarray, rays: np.ndarray, share: float = NORMAL_SMOOTHING
+                   ) -> np.ndarray:
+    """Unit surface normals ``(H, W, 3)`` (camera frame, facing the camera) of a range map.
+
+    The tangents (central differences of the pixels' surface points, one-sided at the
+    border, as :func:`numpy.gradient`) are smoothed by a Gaussian of ``share`` times the
+    image's longer side, ignoring unknown pixels (normalised convolution), before their
+    cross product: a plane keeps its exact normal (its tangents are smooth), a faceted mesh
+    gets smooth ones. NaN where the range is unknown.
+    """
+    import cv2
+
+    ranges = np.asarray(ranges, dtype=np.float32)
+    points = ranges[..., None] * np.asarray(rays, dtype=np.float32)
+    known = np.isfinite(ranges) & (ranges > 0)
+    points[~known] = np.nan
+    tangents = []
+    for axis in (1, 0):
+        tangent = np.gradient(points, axis=axis)
+        valid = np.isfinite(tangent).all(axis=2)
+        tangent[~valid] = 0.0
+        sigma = share * max(ranges.shape)
+        if sigma >= 0.5:
+            weight = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), sigma)
+            tangent = cv2.GaussianBlur(tangent, (0, 0), sigma)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                tangent = tangent / weight[..., None]
+            valid = weight > 1e-3
+        tangent[~valid] = np.nan
+        tangents.append(tangent)
+    normal = np.cross(tangents[0], tangents[1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        normal /= np.linalg.norm(normal, axis=2, keepdims=True)
+        facing = np.where((normal * points).sum(axis=2, keepdims=True) > 0, -1.0, 1.0)
+    normal = (normal * facing).astype(np.float32)
+    normal[~known] = np.nan
+    return np.ascontiguousarray(normal)
 
 
 def reflectance_image(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
@@ -730,9 +752,10 @@ def reflectance_image(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
             got = value.shape if isinstance(value, np.ndarray) else type(value).__name__
             raise ValueError(f"{name} must have shape {shape}, got {got}")
     out = np.empty((h, w, 3), np.float32)
-    _reflectance_kernel(np.ascontiguousarray(image, dtype=np.float32),
-                        np.ascontiguousarray(ranges, dtype=np.float32),
-                        np.ascontiguousarray(rays, dtype=np.float32), fit.log_illumination(),
+    ranges = np.ascontiguousarray(ranges, dtype=np.float32)
+    rays = np.ascontiguousarray(rays, dtype=np.float32)
+    _reflectance_kernel(np.ascontiguousarray(image, dtype=np.float32), ranges,
+                        smooth_normals(ranges, rays), rays, fit.log_illumination(),
                         fit.attenuation, fit.backscatter, float(fit.kappa), fit.rig.positions,
                         fit.rig.axes, float(fit.rig.beam_exponent), _MIN_COS, out)
     return out

@@ -576,6 +576,12 @@ def _assumptions(stats: SurveyStats, exposure: ExposureFit | None, mode: str) ->
                 out.append(f"little range variation: 98% of the range samples lie between "
                            f"{lo:.2f} and {hi:.2f} (Eq. 21 cannot separate attenuation from "
                            "reflectance without it)")
+    if exposure is not None and exposure.source == "correspondences" \
+            and exposure.range_power and not exposure.range_constrained \
+            and mode in ("auto", "multiview"):
+        out.append(f"brightness falls with range only as d^-{exposure.range_power:.1f} "
+                   "(camera-mounted strobes give d^-2 or steeper): no strobes? the multiview "
+                   "model's strobe lighting then does not apply")
     if exposure is not None and exposure.spread > 1.2:
         out.append(f"exposure varies {exposure.spread:.2f}x between frames "
                    f"(from {exposure.source}); every frame is normalised by its own")
