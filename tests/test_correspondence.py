@@ -13,7 +13,7 @@ from seacolour.correspondence import (
     structure_kept,
     track_inconsistency,
 )
-from seacolour.exposure import exposure_from_values, fit_exposure
+from seacolour.exposure import ExposureFit, exposure_from_values, fit_exposure
 from seacolour.selection import CandidateScore, choose_mode
 from seacolour.survey.io import read_image
 
@@ -146,10 +146,10 @@ def test_images_that_share_no_track_with_the_rest_keep_gain_one():
     assert set(fit.unconstrained) == {"c", "d"} and fit.gain("c") == 1.0
 
 
-@pytest.mark.parametrize(("power", "constrained"), [(2.5, True), (0.3, False)])
-def test_lighting_that_follows_range_keeps_gains_off_the_frames_range(power, constrained):
+@pytest.mark.parametrize("power", [2.5, 0.3])
+def test_the_fall_off_with_range_is_measured_and_kept_out_of_the_gains(power):
     """Strobe-like (d^-2.5) or sun-like (d^-0.3) lighting, frames from 1.5-3.5 m, fixed
-    exposure: the fall-off is measured, and only strobe-like lighting gets the constraint."""
+    exposure: the fall-off is measured and neither set of gains takes it for exposure."""
     rng = np.random.default_rng(3)
     n_images, per_image = 30, 200
     altitude = rng.uniform(1.5, 3.5, n_images)
@@ -162,5 +162,14 @@ def test_lighting_that_follows_range_keeps_gains_off_the_frames_range(power, con
                        [f"i{k}" for k in range(n_images)],
                        covariates=np.column_stack([np.log(d), d]), range_terms=(0, 1))
     assert fit.range_power == pytest.approx(power, abs=0.3)
-    assert fit.range_constrained is constrained
-    assert fit.spread < 1.05  # the exposure is fixed
+    assert fit.range_constrained and set(fit.free_gains) == set(fit.gains)
+    assert fit.spread < 1.05 and ExposureFit(fit.free_gains).spread < 1.05
+    assert fit.gain("i3", free=True) == fit.free_gains["i3"]
+
+
+def test_exposure_fit_survives_its_serialisation():
+    fit = ExposureFit({"a": 0.5, "b": 2.0}, "correspondences", 10, 0.1, (), 2.0, True, 2.2,
+                      {"a": 0.6, "b": 1.6})
+    assert ExposureFit.from_dict(fit.to_dict()) == fit
+    with pytest.raises(ValueError, match="finite and positive"):
+        ExposureFit.from_dict({**fit.to_dict(), "free_gains": {"a": -1.0}})

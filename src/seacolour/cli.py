@@ -847,9 +847,12 @@ def inspect(
                      f"{exposure['spread']:.2f}x"
                      + (f", residual {exposure['residual']:.3f} (log); brightness falls "
                         f"with range as d^-{exposure.get('range_power', 0):.1f}"
-                        + (" (lighting follows range: gains kept uncorrelated with the "
-                           "frames' range)" if exposure.get("range_constrained") else "")
                         if exposure["source"] == "correspondences" else ""))
+        free = exposure.get("free_gains") or {}
+        if free:
+            lines.append(f"  exposure only (none, greyworld): brightest/darkest "
+                         f"{max(free.values()) / min(free.values()):.2f}x; the other modes "
+                         "use gains uncorrelated with the frames' range")
     survey = summary["survey"]
     if survey:
         lines.append(f"survey: {survey.get('root')} ({survey.get('images')} images, "

@@ -221,8 +221,15 @@ class CorrectionParams:
         return self.target_mean, float(min(max(self.target_mean * ratio, STD_FLOOR), 0.5))
 
     def gain(self, stem: str) -> float:
-        """Exposure factor of image ``stem`` (1 without exposures or for an unknown stem)."""
-        return 1.0 if self.exposure is None else self.exposure.gain(stem)
+        """Exposure factor of image ``stem`` (1 without exposures or for an unknown stem).
+
+        Modes that do not model the lighting (``none``, ``greyworld``) take the exposure
+        fit's free gains, the best exposure-only normalisation; the others the gains kept
+        uncorrelated with the frames' range (:class:`seacolour.exposure.ExposureFit`).
+        """
+        if self.exposure is None:
+            return 1.0
+        return self.exposure.gain(stem, free=self.mode in ("none", "greyworld"))
 
     def with_mode(self, mode: str) -> CorrectionParams:
         """The same statistics, fits and exposures, applied with another mode.

@@ -26,15 +26,12 @@ __all__ = ["ExposureFit", "exposure_from_values", "fit_exposure"]
 
 _DARK = 2.0 / 255.0  # below: log luminance is mostly noise and quantisation
 _BRIGHT = 0.98  # above, in any channel: clipped, the ratio is wrong
-RANGE_POWER = 1.75
-"""Fall-off with range, as the power ``p`` of an equivalent ``d**-p``, above which lighting
-counts as following range and per-image gains are kept uncorrelated with the frames' range.
-Camera-mounted strobes fall off about as the inverse square or faster (``p >= 2``, more with
-the attenuation on the light's path: 3.3 measured on the simulator); sunlight only with the
-water's attenuation along the view (``p`` about ``b * d``: 1.4 measured on the sunlit,
-shallow whitepoint-rov set). 1.75 lies between, nearer the strobes: taking strobe lighting
-for exposure would remove the very signal the range modes fit, a worse error than leaving
-some exposure drift in a sunlit survey."""
+STROBE_POWER = 1.75
+"""Fall-off with range, as the power ``p`` of an equivalent ``d**-p``, below which the lighting
+does not look like camera-mounted strobes: those fall off about as the inverse square or
+faster (``p >= 2``, more with the attenuation on the light's path; 3.3 measured on the
+simulator), sunlight only with the water's attenuation along the view (``p`` about ``b * d``:
+1.4 measured on the sunlit, shallow whitepoint-rov set)."""
 
 
 @dataclass(frozen=True)
@@ -60,8 +57,13 @@ class ExposureFit:
     range_power : float
         ``range_effect`` as the power ``p`` of an equivalent ``d**-p`` fall-off.
     range_constrained : bool
-        The gains were kept uncorrelated with the frames' mean range (``range_power`` above
-        ``RANGE_POWER``: lighting follows range).
+        ``gains`` are kept uncorrelated with the frames' mean range (the survey has range
+        maps); ``free_gains`` are not.
+    free_gains : dict of str to float
+        With ``range_constrained``: the gains fitted without that constraint, the best
+        exposure-only normalisation (modes that do not model the lighting use them), but
+        they also take the part of the lighting that follows a frame's altitude, which the
+        range modes need to see.
     """
 
     gains: dict[str, float] = field(default_factory=dict)
@@ -72,10 +74,13 @@ class ExposureFit:
     range_effect: float = 1.0
     range_constrained: bool = False
     range_power: float = 0.0
+    free_gains: dict[str, float] = field(default_factory=dict)
 
-    def gain(self, stem: str) -> float:
-        """The factor of image ``stem`` (1 when unknown)."""
-        return float(self.gains.get(stem, 1.0))
+    def gain(self, stem: str, free: bool = False) -> float:
+        """The factor of image ``stem`` (1 when unknown); ``free``: from ``free_gains``
+        where there are any."""
+        gains = self.free_gains if free and self.free_gains else self.gains
+        return float(gains.get(stem, 1.0))
 
     @property
     def spread(self) -> float:
@@ -90,18 +95,19 @@ class ExposureFit:
                 "observations": self.observations, "residual": self.residual,
                 "unconstrained": list(self.unconstrained),
                 "range_effect": self.range_effect, "range_constrained": self.range_constrained,
-                "range_power": self.range_power}
+                "range_power": self.range_power, "free_gains": dict(self.free_gains)}
 
     @classmethod
     def from_dict(cls, data: dict) -> ExposureFit:
         gains = {str(k): float(v) for k, v in dict(data.get("gains") or {}).items()}
-        if not all(np.isfinite(v) and v > 0 for v in gains.values()):
+        free = {str(k): float(v) for k, v in dict(data.get("free_gains") or {}).items()}
+        if not all(np.isfinite(v) and v > 0 for v in (*gains.values(), *free.values())):
             raise ValueError("exposure gains must be finite and positive")
         return cls(gains, str(data.get("source", "none")), int(data.get("observations", 0)),
                    float(data.get("residual", 0.0)),
                    tuple(str(s) for s in data.get("unconstrained", ())),
                    float(data.get("range_effect", 1.0)), bool(data.get("range_constrained")),
-                   float(data.get("range_power", 0.0)))
+                   float(data.get("range_power", 0.0)), free)
 
 
 def _normalised(stems, values) -> dict[str, float]:
@@ -150,7 +156,7 @@ def _largest_component(point: np.ndarray, image: np.ndarray, usable: np.ndarray,
 
 def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
                  stems: list[str] | tuple[str, ...], *, covariates: np.ndarray | None = None,
-                 range_terms: tuple[int, ...] = (), strobe_terms: tuple[int, ...] = (),
+                 range_terms: tuple[int, ...] = (), lighting_terms: tuple[int, ...] = (),
                  iterations: int = 5, huber: float = 0.1,
                  min_observations: int = 10) -> ExposureFit:
     """Per-image gains from the luminance of SfM tracks seen in several images.
@@ -179,17 +185,17 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
         Covariates that are functions of the range. A downward camera sees most of a frame
         from about one altitude, so a gain and the range terms explain a frame's brightness
         about equally well: the data cannot tell auto-exposure from a strobe-lit frame
-        taken from higher up. When the range terms predict a fall-off steeper than
-        ``d**-RANGE_POWER`` (5th to 95th percentile of the survey; lighting that follows
-        range: strobes), the fit is redone with the gains constrained to be
-        uncorrelated over the images with the frames' mean of each range term, which gives
-        all range-related brightness to the lighting, where the range modes model it.
-        Sunlit scenes, where range hardly sets brightness, keep the unconstrained gains.
+        taken from higher up. With range terms the fit is done twice: ``free_gains``
+        without constraint (and without ``lighting_terms``), then ``gains`` constrained to
+        be uncorrelated over the images with the frames' mean of each range term, which
+        gives all range-related brightness to the lighting, where the range modes model
+        it (freeing it doubled the paper's mode's inconsistency on the simulator's Eq. 7
+        preset, 0.036 -> 0.068). The free fit's fall-off is reported (``range_power``).
         The first range term must be the log range.
-    strobe_terms : tuple of int
-        Covariates used only when lighting follows range (e.g. the asymmetric part of a
+    lighting_terms : tuple of int
+        Covariates used only in the constrained fit (e.g. the asymmetric part of a
         quadratic over the frame: strobes mounted off the camera's axis light the frame
-        unevenly, where sunlight and lens vignetting are radial).
+        unevenly, where lens vignetting is radial).
     iterations : int
         Reweighting rounds.
     huber : float
@@ -247,23 +253,28 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
     target = np.log(y[usable])
     shared = extra[usable]
     shared = shared - shared.mean(axis=0)  # centred: the constant belongs to the points
-    plain = [k for k in range(shared.shape[1]) if k not in strobe_terms]
+    plain = [k for k in range(shared.shape[1]) if k not in lighting_terms]
     solution, residual = _solve(target, p_col, i_col, n_p, n_i, shared[:, plain], (),
                                 iterations, huber)
     effect, power = _range_effect(shared[:, plain], solution[n_p + n_i:],
                                   tuple(plain.index(k) for k in range_terms))
-    constrained = bool(range_terms) and power > RANGE_POWER
+
+    def gains_of(solution: np.ndarray) -> dict[str, float]:
+        log_gain = solution[n_p:n_p + n_i] - solution[n_p:n_p + n_i].mean()
+        gains = {s: 1.0 for s in stems}
+        for index, value in zip(i_ids, log_gain, strict=True):
+            gains[stems[index]] = float(np.exp(value))
+        return gains
+
+    free = gains_of(solution)
+    constrained = bool(range_terms)
     if constrained:
         solution, residual = _solve(target, p_col, i_col, n_p, n_i, shared, range_terms,
                                     iterations, huber)
-    log_gain = solution[n_p:n_p + n_i]
-    log_gain -= log_gain.mean()
-    gains = {s: 1.0 for s in stems}
-    for index, value in zip(i_ids, log_gain, strict=True):
-        gains[stems[index]] = float(np.exp(value))
     scale = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
-    return ExposureFit(gains, "correspondences", len(target), scale, loose,
-                       float(np.exp(effect)), constrained, float(power))
+    return ExposureFit(gains_of(solution), "correspondences", len(target), scale, loose,
+                       float(np.exp(effect)), constrained, float(power),
+                       free if constrained else {})
 
 
 def _range_effect(shared: np.ndarray, coefficients: np.ndarray, terms: tuple[int, ...]

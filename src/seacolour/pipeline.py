@@ -44,7 +44,7 @@ from seacolour.correspondence import (
     structure_kept,
     track_inconsistency,
 )
-from seacolour.exposure import ExposureFit, exposure_from_values, fit_exposure
+from seacolour.exposure import STROBE_POWER, ExposureFit, exposure_from_values, fit_exposure
 from seacolour.fit import check_target, fit_attenuation
 from seacolour.journal import Journal, file_digest, fingerprint
 from seacolour.model import MODEL_NAME, load_model, model_bytes, save_model
@@ -498,13 +498,13 @@ def _exposure(found: Survey, tracks: Tracks | None, source: str,
     fitted = fit_exposure(np.concatenate(values), np.concatenate(point),
                           np.concatenate(image), stems, covariates=extra,
                           range_terms=(0, 1) if ranged else (),
-                          strobe_terms=(3, 4, 5, 6) if ranged else ())
+                          lighting_terms=(3, 4, 5, 6) if ranged else ())
     if fitted.source == "none":
         return None
-    log.info("exposure from %d correspondences: brightest/darkest frame %.2fx; brightness "
-             "falls with range as d^-%.1f%s", fitted.observations, fitted.spread,
-             fitted.range_power, " (lighting follows range: gains kept uncorrelated with "
-             "the frames' range)" if fitted.range_constrained else "")
+    log.info("exposure from %d correspondences: brightest/darkest frame %.2fx (%.2fx for "
+             "exposure only); brightness falls with range as d^-%.1f", fitted.observations,
+             fitted.spread, ExposureFit(fitted.free_gains or fitted.gains).spread,
+             fitted.range_power)
     return fitted
 
 
@@ -538,7 +538,7 @@ def _track_sample_job(items: Sequence[SurveyItem], tracks: Tracks,
         centre = np.array([size[1], size[0]]) / 2.0
         x, y = ((uv - centre) / centre.max()).T
         # log range, range, radial vignetting; then the rest of a quadratic over the frame,
-        # for strobe lighting only (exposure.fit_exposure's strobe_terms)
+        # for the fit that leaves the lighting to the lighting (fit_exposure's lighting_terms)
         with np.errstate(invalid="ignore", divide="ignore"):
             covariates = np.column_stack([np.log(d), d, x * x + y * y, x, y, x * y,
                                           x * x - y * y])
@@ -577,7 +577,7 @@ def _assumptions(stats: SurveyStats, exposure: ExposureFit | None, mode: str) ->
                            f"{lo:.2f} and {hi:.2f} (Eq. 21 cannot separate attenuation from "
                            "reflectance without it)")
     if exposure is not None and exposure.source == "correspondences" \
-            and exposure.range_power and not exposure.range_constrained \
+            and exposure.range_constrained and exposure.range_power < STROBE_POWER \
             and mode in ("auto", "multiview"):
         out.append(f"brightness falls with range only as d^-{exposure.range_power:.1f} "
                    "(camera-mounted strobes give d^-2 or steeper): no strobes? the multiview "

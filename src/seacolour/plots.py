@@ -754,7 +754,13 @@ def draw_exposure(exposure: ExposureFit) -> Figure:
     gains = np.array([exposure.gains[s] for s in stems])
     fig = _figure(2 * _MAP_WIDTH, 3.0)
     ax = fig.subplots()
-    ax.plot(np.arange(len(gains)), gains, "o-", ms=3, lw=1)
+    ax.plot(np.arange(len(gains)), gains, "o-", ms=3, lw=1,
+            label="gains (uncorrelated with the frames' range)" if exposure.free_gains
+            else "gains")
+    if exposure.free_gains:
+        ax.plot(np.arange(len(gains)), [exposure.gain(s, free=True) for s in stems], "s--",
+                ms=2, lw=0.8, label="exposure only (none, greyworld)")
+        ax.legend(fontsize=7)
     ax.set_yscale("log")
     ax.axhline(1.0, color="0.6", lw=0.8)
     ax.set_xlabel("image (survey order)", fontsize=8)
