@@ -52,8 +52,8 @@ def test_a_survey_no_mode_can_improve_gets_exposure_only_and_a_warning(
     with caplog.at_level(logging.WARNING):
         path = fit_survey(survey, mode="auto", out=tmp_path / "m.npz")
     params = load_model(path)
-    assert params.mode == "none"
-    assert not params.selection["beats_raw"]
+    assert params.mode == "none" and params.exposure is None  # the raw images, unchanged
+    assert not params.selection["beats_raw"] and params.selection["exposure_dropped"]
     assert "no mode beats the raw images" in caplog.text
     raw = params.selection["raw"]["held_out"]["mean"]
     for mode in ("pixel", "attenuation"):

@@ -13,7 +13,7 @@ from seacolour.correspondence import (
     structure_kept,
     track_inconsistency,
 )
-from seacolour.exposure import ExposureFit, exposure_from_values, fit_exposure
+from seacolour.exposure import STROBE_POWER, ExposureFit, exposure_from_values, fit_exposure
 from seacolour.selection import CandidateScore, choose_mode
 from seacolour.survey.io import read_image
 
@@ -162,9 +162,13 @@ def test_the_fall_off_with_range_is_measured_and_kept_out_of_the_gains(power):
                        [f"i{k}" for k in range(n_images)],
                        covariates=np.column_stack([np.log(d), d]), range_terms=(0, 1))
     assert fit.range_power == pytest.approx(power, abs=0.3)
-    assert fit.range_constrained and set(fit.free_gains) == set(fit.gains)
-    assert fit.spread < 1.05 and ExposureFit(fit.free_gains).spread < 1.05
-    assert fit.gain("i3", free=True) == fit.free_gains["i3"]
+    assert fit.range_constrained and fit.spread < 1.05
+    if power > STROBE_POWER:  # strobe-like: no free gains (they would take the lighting)
+        assert fit.free_gains == {} and fit.gain("i3", free=True) == fit.gain("i3")
+    else:
+        assert set(fit.free_gains) == set(fit.gains)
+        assert ExposureFit(fit.free_gains).spread < 1.05
+        assert fit.gain("i3", free=True) == fit.free_gains["i3"]
 
 
 def test_exposure_fit_survives_its_serialisation():

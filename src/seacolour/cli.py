@@ -503,7 +503,7 @@ def sfm_command(
 
 Mode = Annotated[str, typer.Option(
     help="auto: fit every applicable mode and keep the one most consistent on held-out SfM "
-         "tracks that keeps image structure, or none when no mode beats the raw images; "
+         "tracks that keeps image structure, or the raw images when no mode beats them; "
          "none: exposure normalisation only; greyworld: per channel (Eq. 8-14); pixel: per "
          "pixel (Eq. 15-17); attenuation: per pixel and range (Eq. 18-22); multiview: water, "
          "strobes and lighting calibrated from surface points seen in several images (needs "

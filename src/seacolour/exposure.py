@@ -60,10 +60,11 @@ class ExposureFit:
         ``gains`` are kept uncorrelated with the frames' mean range (the survey has range
         maps); ``free_gains`` are not.
     free_gains : dict of str to float
-        With ``range_constrained``: the gains fitted without that constraint, the best
-        exposure-only normalisation (modes that do not model the lighting use them), but
+        With ``range_constrained`` and lighting that does not follow range (``range_power``
+        below ``STROBE_POWER``: no strobes): the gains fitted without that constraint, the
+        best exposure-only normalisation (modes that do not model the lighting use them);
         they also take the part of the lighting that follows a frame's altitude, which the
-        range modes need to see.
+        range modes need to see. Empty otherwise.
     """
 
     gains: dict[str, float] = field(default_factory=dict)
@@ -190,7 +191,8 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
         be uncorrelated over the images with the frames' mean of each range term, which
         gives all range-related brightness to the lighting, where the range modes model
         it (freeing it doubled the paper's mode's inconsistency on the simulator's Eq. 7
-        preset, 0.036 -> 0.068). The free fit's fall-off is reported (``range_power``).
+        preset, 0.036 -> 0.068). The free fit's fall-off is reported (``range_power``);
+        the free gains are kept only where it is below ``STROBE_POWER``.
         The first range term must be the log range.
     lighting_terms : tuple of int
         Covariates used only in the constrained fit (e.g. the asymmetric part of a
@@ -272,9 +274,12 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
         solution, residual = _solve(target, p_col, i_col, n_p, n_i, shared, range_terms,
                                     iterations, huber)
     scale = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
+    # Free gains only where the lighting does not follow range (no strobes): with strobes
+    # they take the altitude's lighting for exposure (on the simulator they made the
+    # exposure-only result less consistent than the raw images).
     return ExposureFit(gains_of(solution), "correspondences", len(target), scale, loose,
                        float(np.exp(effect)), constrained, float(power),
-                       free if constrained else {})
+                       free if constrained and power < STROBE_POWER else {})
 
 
 def _range_effect(shared: np.ndarray, coefficients: np.ndarray, terms: tuple[int, ...]

@@ -289,11 +289,12 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "auto",
         Survey folder (the survey folder contract).
     mode : {"auto", "none", "greyworld", "pixel", "attenuation", "multiview"}
         ``auto`` (default) fits every applicable mode and keeps the one with the lowest
-        inconsistency on held-out SfM tracks that keeps image structure, or ``none`` when
-        no mode beats the raw images (:mod:`seacolour.selection`; the model records every
-        candidate's scores). Or one mode: exposure normalisation only (``none``),
-        per-channel grey-world (Eq. 8-14), per-pixel grey-world (Eq. 15-17), per-pixel
-        and range (Eq. 18-22), or the physical model calibrated from cross-view
+        inconsistency on held-out SfM tracks that keeps image structure, or ``none``
+        without exposure normalisation (the raw images) when no mode beats the raw images
+        (:mod:`seacolour.selection`; the model records every candidate's scores). Or
+        one mode: exposure normalisation only (``none``), per-channel grey-world
+        (Eq. 8-14), per-pixel grey-world (Eq. 15-17), per-pixel and range (Eq. 18-22), or
+        the physical model calibrated from cross-view
         correspondences (:mod:`seacolour.multiview`; needs ``sfm/`` and a mesh; the same
         single pass over the images gathers them).
     out : path-like, optional
@@ -632,15 +633,20 @@ def _select_mode(found: Survey, params: CorrectionParams, tracks: Tracks | None,
               "raw": raw.to_dict(), "candidates": {k: v.to_dict() for k, v in scores.items()},
               "not_chosen": selection.reasons, "not_applicable": not_applicable,
               "images_scored": len(scored_items), "held_out_tracks": int(tracks.held_out.sum())}
+    chosen = params.with_mode(selection.chosen)
     if not selection.beats_raw:
+        # Not even exposure normalisation beats the raw images: write them as they are.
         log.warning("no mode beats the raw images on held-out correspondences (raw %.4f, "
-                    "best %s); keeping exposure normalisation only ('none')",
+                    "%s); writing the raw images (mode 'none' without exposure "
+                    "normalisation)",
                     raw.held_out["mean"] if raw.held_out else float("nan"),
                     ", ".join(f"{k} {v.held_out['mean']:.4f}" for k, v in scores.items()
                               if v.held_out) or "none scored")
+        chosen = dataclasses.replace(chosen, exposure=None)
+        record["exposure_dropped"] = True
     else:
         log.info("--mode auto chose %r", selection.chosen)
-    return _with_selection(params.with_mode(selection.chosen), record)
+    return _with_selection(chosen, record)
 
 
 def _with_selection(params: CorrectionParams, selection: dict) -> CorrectionParams:

@@ -4,8 +4,9 @@ Every applicable mode is fitted; each then corrects the images that hold **held-
 tracks (a fixed, seeded part that no fit uses, :func:`seacolour.correspondence.split_tracks`)
 and is scored by the tracks' inconsistency and by how much image structure it keeps
 (:func:`seacolour.correspondence.structure_kept`). :func:`choose_mode` keeps the lowest
-inconsistency among the candidates that keep structure, and falls back to exposure
-normalisation alone (mode ``"none"``) when no candidate beats the raw images: a correction
+inconsistency among the candidates that keep structure, and falls back to mode ``"none"``
+when no candidate beats the raw images (the pipeline then also drops the exposure
+normalisation, which did not beat them either, and writes the raw images): a correction
 that makes a survey less consistent than doing nothing is never the default.
 """
 

@@ -398,7 +398,8 @@ def _selection(summary: dict) -> str:
         raw = sel["raw"]["held_out"]["mean"]
         warn = "" if sel.get("beats_raw") else (
             '<p class="warning"><strong>No mode beats the raw images</strong> on held-out '
-            "correspondences: the result is exposure normalisation only.</p>")
+            "correspondences, not even exposure normalisation: the output is the raw "
+            "images.</p>")
         rows = []
         for mode, score in sel["candidates"].items():
             held = score.get("held_out")
