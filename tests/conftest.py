@@ -51,3 +51,23 @@ def make_tiny_survey():
         return root
 
     return make
+
+
+@pytest.fixture
+def survey_with_a_wrong_range_map(sim_survey, tmp_path, monkeypatch):
+    """A copy of :func:`sim_survey` without range maps, whose ``compute_ranges`` makes
+    ``img_0007``'s range map 1.3x too long (the others true): returns the survey folder."""
+    import shutil
+
+    from seacolour.ranges import MeshRanges
+
+    root = tmp_path / "survey"
+    shutil.copytree(sim_survey.survey, root, ignore=shutil.ignore_patterns("ranges"))
+    original = MeshRanges.range_map_by
+
+    def perturbed(self, view):
+        ranges, fell_back = original(self, view)
+        return (1.3 * ranges if view.name == "img_0007.png" else ranges), fell_back
+
+    monkeypatch.setattr(MeshRanges, "range_map_by", perturbed)
+    return root

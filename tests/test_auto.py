@@ -140,18 +140,10 @@ def test_strobe_lighting_from_varying_altitude_is_not_taken_for_exposure(sim_sur
 
 
 def test_a_range_map_that_disagrees_with_its_points_stays_out_of_the_range_fit(
-        sim_survey, tmp_path, monkeypatch, caplog):
-    from seacolour.ranges import MeshRanges, compute_ranges
+        survey_with_a_wrong_range_map, tmp_path, caplog):
+    from seacolour.ranges import compute_ranges
 
-    root = tmp_path / "survey"
-    shutil.copytree(sim_survey.survey, root, ignore=shutil.ignore_patterns("ranges"))
-    original = MeshRanges.range_map_by
-
-    def perturbed(self, view):
-        ranges, fell_back = original(self, view)
-        return (1.3 * ranges if view.name == "img_0007.png" else ranges), fell_back
-
-    monkeypatch.setattr(MeshRanges, "range_map_by", perturbed)
+    root = survey_with_a_wrong_range_map
     compute_ranges(root)
     with caplog.at_level(logging.WARNING):
         params = load_model(fit_survey(root, mode="attenuation", out=tmp_path / "m.npz"))

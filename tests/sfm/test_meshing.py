@@ -196,19 +196,11 @@ def test_point_residual_of_a_true_and_a_scaled_range_map(sim_survey):
     assert np.isnan(point_residual(view, np.full_like(truth, np.nan), seen))
 
 
-def test_a_range_map_that_disagrees_with_its_points_is_flagged(sim_survey, tmp_path,
-                                                               monkeypatch, caplog):
-    from seacolour.ranges import MeshRanges, read_ranges_summary
+def test_a_range_map_that_disagrees_with_its_points_is_flagged(survey_with_a_wrong_range_map,
+                                                               caplog):
+    from seacolour.ranges import read_ranges_summary
 
-    root = tmp_path / "survey"
-    shutil.copytree(sim_survey.survey, root, ignore=shutil.ignore_patterns("ranges"))
-    original = MeshRanges.range_map_by
-
-    def perturbed(self, view):
-        ranges, fell_back = original(self, view)
-        return (1.3 * ranges if view.name == "img_0007.png" else ranges), fell_back
-
-    monkeypatch.setattr(MeshRanges, "range_map_by", perturbed)
+    root = survey_with_a_wrong_range_map
     with caplog.at_level("WARNING", logger="seacolour.ranges"):
         result = compute_ranges(root)
     assert result.method == "mesh" and result.suspect == ["img_0007"]
