@@ -3,8 +3,11 @@
 The core is pure arrays: a boulder-field terrain and its albedo
 (:mod:`~seacolour.simulate.terrain`), a lawnmower survey (:mod:`~seacolour.simulate.trajectory`)
 and image formation (:mod:`~seacolour.simulate.render`: strobes, attenuation, vignetting,
-backscatter, sensor noise; or Eq. 7 of Bryson et al. exactly). :func:`simulate_survey` writes
-it out as a survey folder (the contract of :mod:`seacolour.survey`) and ``<out>-truth``.
+backscatter, sensor noise; or Eq. 7 of Bryson et al. exactly; and, for the ``field`` preset,
+unequal reflector strobes, sunlight, marine snow and auto-exposure). :func:`simulate_survey`
+writes it out as a survey folder (the contract of :mod:`seacolour.survey`), with an imperfect
+reconstruction where asked (pose errors, a smoothed, coarser or noisy mesh), and
+``<out>-truth``.
 """
 
 from seacolour.simulate.params import PRESETS, SimulationParams

@@ -63,12 +63,34 @@ def shadow_rays(points, normals, hit, strobes, bias):  # pragma: no cover
 
 
 @njit(cache=True, nogil=True, fastmath=True)
+def beam_at(cos_beam, mode, beam_exponent, consts):  # pragma: no cover
+    """The beam profile of :func:`seacolour.simulate.render.beam_profile` (``cos_beam > 0``).
+
+    ``mode`` 0: ``cos ** beam_exponent``; 1: the reflector profile with ``consts`` from
+    :func:`seacolour.simulate.render.beam_constants`.
+    """
+    if mode == 0:
+        return cos_beam * cos_beam if beam_exponent == 2.0 else cos_beam ** beam_exponent
+    alpha = math.acos(min(cos_beam, 1.0))
+    t = (alpha - consts[0]) / consts[1]
+    edge = (alpha - consts[3]) / consts[4]
+    if edge > 700.0:  # exp would overflow: far outside the soft edge
+        return 0.0
+    return (1.0 + consts[2] * math.exp(-0.5 * t * t)) / (1.0 + math.exp(edge)) / consts[5]
+
+
+@njit(cache=True, nogil=True, fastmath=True)
 def shade_physical(points, normals, albedo, dist, hit, visible, strobes, axes, attenuation,
-                   colour, beam_exponent, gain, vignetting, backscatter, backscatter_rate,
-                   out):  # pragma: no cover
-    """Strobe-lit, attenuated, vignetted radiance plus backscatter (render module docstring)."""
+                   colours, beam_mode, beam_exponent, beam_consts, gain, vignetting,
+                   backscatter, backscatter_rate, ambient, out):  # pragma: no cover
+    """Strobe- and sun-lit, attenuated, vignetted radiance plus backscatter.
+
+    The physical model of the render module docstring, before auto-exposure; ``colours``
+    is ``(K, 3)`` (per-strobe output), ``ambient`` the image's ``A(λ)`` (read units).
+    """
     n_pts = points.shape[0]
     k_str = strobes.shape[0]
+    sunlit = ambient[0] > 0.0 or ambient[1] > 0.0 or ambient[2] > 0.0
     for n in range(n_pts):
         if not hit[n]:
             for c in range(3):
@@ -90,11 +112,11 @@ def shade_physical(points, normals, albedo, dist, hit, visible, strobes, axes, a
             cos_inc = -(lx * normals[n, 0] + ly * normals[n, 1] + lz * normals[n, 2])
             if cos_beam <= 0.0 or cos_inc <= 0.0:
                 continue
-            beam = cos_beam * cos_beam if beam_exponent == 2.0 else cos_beam ** beam_exponent
+            beam = beam_at(cos_beam, beam_mode, beam_exponent, beam_consts)
             power = beam * cos_inc / (r * r)
-            light0 += power * colour[0] * math.exp(-attenuation[0] * r)
-            light1 += power * colour[1] * math.exp(-attenuation[1] * r)
-            light2 += power * colour[2] * math.exp(-attenuation[2] * r)
+            light0 += power * colours[k, 0] * math.exp(-attenuation[0] * r)
+            light1 += power * colours[k, 1] * math.exp(-attenuation[1] * r)
+            light2 += power * colours[k, 2] * math.exp(-attenuation[2] * r)
         scatter = 1.0 - math.exp(-backscatter_rate * d)
         scale = gain * vignetting[n]
         out[n, 0] = scale * albedo[n, 0] * light0 * math.exp(-attenuation[0] * d) \
@@ -103,6 +125,43 @@ def shade_physical(points, normals, albedo, dist, hit, visible, strobes, axes, a
             + backscatter[1] * scatter
         out[n, 2] = scale * albedo[n, 2] * light2 * math.exp(-attenuation[2] * d) \
             + backscatter[2] * scatter
+        if sunlit and normals[n, 2] > 0.0:  # downwelling light on surfaces facing up
+            up = vignetting[n] * normals[n, 2]
+            for c in range(3):
+                out[n, c] += up * albedo[n, c] * ambient[c] * math.exp(-attenuation[c] * d)
+
+
+@njit(cache=True, nogil=True)
+def composite_snow(expected, alpha, width, height, particles):  # pragma: no cover
+    """Draw particles over an image, far to near, as soft-edged discs (in place).
+
+    ``expected`` is the ``(H*W, 3)`` image, ``alpha`` the ``(H*W,)`` coverage so far;
+    ``particles`` rows are ``(u, v, radius_px, peak_alpha, L_r, L_g, L_b)``, sorted far to
+    near: a particle covers ``peak_alpha * clip(radius + 0.5 - distance, 0, 1)`` of a pixel
+    (distance from the pixel centre, in pixels; an anti-aliased disc) and replaces that
+    share of what lies behind it with its radiance ``L``.
+    """
+    for m in range(particles.shape[0]):
+        u = particles[m, 0]
+        v = particles[m, 1]
+        rad = particles[m, 2]
+        peak = particles[m, 3]
+        i0 = max(0, int(math.floor(v - rad - 1.0)))
+        i1 = min(height - 1, int(math.ceil(v + rad + 1.0)))
+        j0 = max(0, int(math.floor(u - rad - 1.0)))
+        j1 = min(width - 1, int(math.ceil(u + rad + 1.0)))
+        for i in range(i0, i1 + 1):
+            dy = i + 0.5 - v
+            for j in range(j0, j1 + 1):
+                dx = j + 0.5 - u
+                cover = rad + 0.5 - math.sqrt(dx * dx + dy * dy)
+                if cover <= 0.0:
+                    continue
+                a = peak * min(cover, 1.0)
+                n = i * width + j
+                for c in range(3):
+                    expected[n, c] = (1.0 - a) * expected[n, c] + a * particles[m, 4 + c]
+                alpha[n] = 1.0 - (1.0 - alpha[n]) * (1.0 - a)
 
 
 @njit(cache=True, nogil=True)

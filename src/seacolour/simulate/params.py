@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass, fields, replace
 
 MODELS = ("physical", "eq7")
+BEAMS = ("cos", "reflector")
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,24 @@ class SimulationParams:
         Beam pattern ``cos(angle from the strobe axis) ** p``.
     strobe_colour : (float, float, float)
         Relative strobe output per channel (also the channel factor of a(u, v) in eq7).
+    strobe_power : (float, float)
+        Relative power of strobe 0 (at +x) and strobe 1 (at -x); physical model only.
+        Both may be 0 (a sunlit survey) where ``ambient`` is set.
+    strobe_tint : (float, float, float)
+        Colour of strobe 1 relative to strobe 0 (its output is
+        ``strobe_power[1] * strobe_colour * strobe_tint``).
+    strobe_shift : tuple of 6 float
+        Camera-frame displacement (m) of strobe 0 (first three) and strobe 1 (last three)
+        from their symmetric mounts ``(±strobe_offset, 0, 0)``: an asymmetric rig.
+    strobe_beam : {"cos", "reflector"}
+        Beam profile as a function of the angle α from the strobe axis. ``"cos"``:
+        ``cos(α) ** strobe_beam_exponent``. ``"reflector"``: a reflector's beam, brighter
+        in a ring and with a soft edge, ``(1 + G·exp(-(α - α_r)² / (2 w_r²))) /
+        (1 + exp((α - α_e) / w_e))`` normalised to 1 on the axis.
+    strobe_ring_deg, strobe_ring_width_deg, strobe_ring_gain : float
+        α_r, w_r (degrees) and G of the reflector profile.
+    strobe_edge_deg, strobe_edge_width_deg : float
+        α_e and w_e (degrees) of the reflector profile's soft edge.
     shadows : bool
         Cast shadow rays to the strobes (physical model).
     vignetting_exponent : float
@@ -102,6 +121,45 @@ class SimulationParams:
         at ``altitude`` in the image centre at this fraction of full scale.
     noise : bool
         Add Poisson-Gaussian noise (quantisation to integers always happens).
+    auto_exposure_target : float
+        0: the fixed exposure gain for every image. Otherwise an auto-exposure camera: each
+        image's gain is the fixed gain times ``auto_exposure_target / meter``, clipped to
+        1/4 .. 4, times log-normal noise; ``meter`` is the mean Rec. 709 luminance of the
+        noiseless image at the fixed gain (read units). Recorded only in the truth
+        (``exposure.json``), as a camera without EXIF would.
+    auto_exposure_noise : float
+        Standard deviation of the log of the auto-exposure gain's noise factor.
+    ambient : (float, float, float)
+        Downwelling (sun) light per channel, physical model only: the image value (read
+        units, at the fixed gain, before vignetting) of a white horizontal surface at zero
+        range lit by it alone. It lights a surface by ``max(0, n · up)`` and is attenuated
+        by ``exp(-b(λ) d)`` on the way to the camera (its attenuation down the water column
+        is folded into these values); strobe shadows do not apply to it.
+    ambient_variation : float
+        Per-image strength of the ambient light: ``1 + ambient_variation · u``, u uniform
+        in [-1, 1] (passing clouds, surface waves).
+    marine_snow : float
+        Mean number of marine-snow particles per 1360x1024 frame (scaled with the image
+        area), physical model only. Particles are spread uniformly through the water
+        between the camera (from 0.3 m) and the seafloor, lit by the strobes, and drawn as
+        small soft discs (defocused near the camera) over the seafloor behind them.
+    snow_radius_mm : (float, float)
+        Smallest and largest particle radius (mm); radii are log-uniform.
+    snow_albedo : float
+        Reflectance of a particle towards the camera.
+    pose_error_deg, pose_error_m : float
+        RMS rotation (degrees) and centre (m) error of the poses written to ``sfm/``, random
+        per image; the true poses go to ``OUT-truth/sfm/``.
+    mesh_smoothing : float
+        Gaussian sigma (m) by which the survey's ``mesh.ply`` (and so its ``ranges/``) is
+        smoothed relative to the true terrain.
+    mesh_decimation : int
+        The survey's mesh keeps every ``mesh_decimation``-th height sample (coarser grid).
+    mesh_noise : float
+        Standard deviation (m) of spatially-correlated vertex height noise on the survey's
+        mesh.
+    mesh_noise_wavelength : float
+        Correlation length (m) of that noise.
     points_per_image : int
         Sparse points sampled on the surface per image, for the COLMAP model.
     """
@@ -158,6 +216,30 @@ class SimulationParams:
     noise: bool = True
     # sparse model
     points_per_image: int = 30
+    # Field effects (issue #13): every default leaves the images and files of the presets
+    # above unchanged; their randomness comes from a separate stream of the seed.
+    strobe_power: tuple[float, float] = (1.0, 1.0)
+    strobe_tint: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    strobe_shift: tuple[float, float, float, float, float, float] = (0.0,) * 6
+    strobe_beam: str = "cos"
+    strobe_ring_deg: float = 20.0
+    strobe_ring_width_deg: float = 6.0
+    strobe_ring_gain: float = 0.35
+    strobe_edge_deg: float = 32.0
+    strobe_edge_width_deg: float = 3.5
+    auto_exposure_target: float = 0.0
+    auto_exposure_noise: float = 0.0
+    ambient: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    ambient_variation: float = 0.0
+    marine_snow: float = 0.0
+    snow_radius_mm: tuple[float, float] = (0.5, 3.0)
+    snow_albedo: float = 0.6
+    pose_error_deg: float = 0.0
+    pose_error_m: float = 0.0
+    mesh_smoothing: float = 0.0
+    mesh_decimation: int = 1
+    mesh_noise: float = 0.0
+    mesh_noise_wavelength: float = 0.2
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -165,7 +247,8 @@ class SimulationParams:
         positive = ("grid_spacing", "relief_wavelength", "texture_spacing", "sensor_width",
                     "sensor_height", "focal_px", "altitude", "terrain_following_sigma",
                     "strobe_beam_exponent", "eq7_bump_sigma", "full_well", "exposure_level",
-                    "points_per_image", "backscatter_rate")
+                    "points_per_image", "backscatter_rate", "strobe_ring_width_deg",
+                    "strobe_edge_width_deg", "mesh_noise_wavelength")
         for name in positive:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -173,7 +256,11 @@ class SimulationParams:
         non_negative = ("terrain_margin", "relief_amplitude", "boulder_density",
                         "boulder_height_max", "rugosity_amplitude", "altitude_variation",
                         "attitude_jitter_deg", "track_wander", "strobe_offset",
-                        "strobe_tilt_deg", "vignetting_exponent", "read_noise_dn")
+                        "strobe_tilt_deg", "vignetting_exponent", "read_noise_dn",
+                        "strobe_ring_deg", "strobe_ring_gain", "strobe_edge_deg",
+                        "auto_exposure_target", "auto_exposure_noise", "ambient_variation",
+                        "marine_snow", "snow_albedo", "pose_error_deg", "pose_error_m",
+                        "mesh_smoothing", "mesh_noise")
         for name in non_negative:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
@@ -184,10 +271,38 @@ class SimulationParams:
                 raise ValueError(f"{name} must be in [0, 1), got {value!r}")
         for name, length in (("attenuation", 3), ("backscatter", 3), ("strobe_colour", 3),
                              ("eq7_bump_amplitude", 3), ("eq7_offset", 3),
-                             ("eq7_bump_centre", 2), ("boulder_radius", 2)):
+                             ("eq7_bump_centre", 2), ("boulder_radius", 2),
+                             ("strobe_power", 2), ("strobe_tint", 3), ("ambient", 3),
+                             ("snow_radius_mm", 2)):
             value = getattr(self, name)
             if len(value) != length or any(not math.isfinite(v) or v < 0 for v in value):
                 raise ValueError(f"{name} must be {length} non-negative numbers, got {value!r}")
+        if len(self.strobe_shift) != 6 or any(not math.isfinite(v) for v in self.strobe_shift):
+            raise ValueError(f"strobe_shift must be 6 finite numbers (m), got "
+                             f"{self.strobe_shift!r}")
+        if self.strobe_beam not in BEAMS:
+            raise ValueError(f"strobe_beam must be one of {', '.join(BEAMS)}, "
+                             f"got {self.strobe_beam!r}")
+        if not max(self.strobe_power) > 0 and not max(self.ambient) > 0:
+            raise ValueError(f"strobe_power must have a positive entry unless there is "
+                             f"ambient light, got {self.strobe_power!r}")
+        if self.ambient_variation >= 1:
+            raise ValueError(f"ambient_variation must be below 1, got "
+                             f"{self.ambient_variation!r}")
+        low, high = self.snow_radius_mm
+        if not 0 < low <= high:
+            raise ValueError(f"snow_radius_mm must be (min, max) with 0 < min <= max, "
+                             f"got {self.snow_radius_mm!r}")
+        if (isinstance(self.mesh_decimation, bool) or not isinstance(self.mesh_decimation, int)
+                or self.mesh_decimation < 1):
+            raise ValueError(f"mesh_decimation must be an integer >= 1, got "
+                             f"{self.mesh_decimation!r}")
+        if self.model == "eq7":
+            for name in ("ambient", "marine_snow"):
+                value = getattr(self, name)
+                if (max(value) if isinstance(value, tuple) else value) > 0:
+                    raise ValueError(f"{name} needs model='physical' (Eq. 7 has no such "
+                                     f"term), got {value!r}")
         if not 0 <= self.top_crust <= 1:
             raise ValueError(f"top_crust must be in [0, 1], got {self.top_crust!r}")
         low, high = self.top_crust_height
@@ -221,8 +336,26 @@ class SimulationParams:
 #: seed, same terrain and poses) with Eq. 7 as the image formation model and less noise, so
 #: that a fit of a*, b, c can be checked against the truth. ``"biased"`` is the default
 #: scene with red crusts on the boulder tops (the paper's open problem, Sec. VI).
+#: ``"field"`` is the default scene and survey with what real surveys add and our multiview
+#: model fixes: two unequal strobes (the second at 60% power, warmer, mounted
+#: asymmetrically) with a reflector's ring-and-soft-edge beam instead of cos^p, sunlight
+#: from above varying +-20% per image, marine snow, an unrecorded auto-exposure (3% noise)
+#: and imperfect SfM (poses off by 0.1 degree / 5 mm RMS, the mesh smoothed by 3 cm and on a
+#: grid twice as coarse).
 PRESETS: dict[str, SimulationParams] = {
     "default": SimulationParams(),
     "eq7": replace(SimulationParams(), model="eq7", full_well=40000.0, read_noise_dn=1.0),
     "biased": replace(SimulationParams(), top_crust=0.9),
+    "field": replace(
+        SimulationParams(),
+        strobe_power=(1.0, 0.6), strobe_tint=(1.0, 0.96, 0.88),
+        strobe_shift=(0.05, 0.03, 0.0, -0.08, -0.02, 0.04), strobe_beam="reflector",
+        # Daylight under ~10 m of the same water, exp(-b * 10 m) per channel (so red is
+        # almost gone), scaled to about a quarter of the strobes' blue on the seafloor.
+        ambient=(0.008, 0.22, 0.30), ambient_variation=0.2,
+        # Mid-grey metering: the mean luminance is put at 18% of full scale.
+        auto_exposure_target=0.18, auto_exposure_noise=0.03,
+        marine_snow=300.0,
+        pose_error_deg=0.1, pose_error_m=0.005, mesh_smoothing=0.03, mesh_decimation=2,
+    ),
 }

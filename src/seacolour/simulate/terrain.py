@@ -330,3 +330,29 @@ def _albedo(params: SimulationParams, origin: np.ndarray, grid_spacing: float,
                    ).astype(np.float32)
         np.clip(colour, 0.005, 0.98, out=colour)
     return colour
+
+
+def survey_terrain(terrain: Terrain, params: SimulationParams,
+                   rng: np.random.Generator) -> Terrain:
+    """The terrain as an imperfect reconstruction sees it: the survey's ``mesh.ply``.
+
+    The true heights smoothed by a Gaussian of sigma ``mesh_smoothing`` (m), kept on every
+    ``mesh_decimation``-th grid sample (the smoothing also keeps that from aliasing), plus
+    ``mesh_noise`` (m, standard deviation) of smooth height noise, ``mesh_noise_wavelength``
+    apart. Same origin and albedo; the grid spacing grows with the decimation. Returns
+    ``terrain`` itself when all three are zero (or one).
+    """
+    if params.mesh_smoothing == 0 and params.mesh_decimation == 1 and params.mesh_noise == 0:
+        return terrain
+    heights = terrain.heights
+    if params.mesh_smoothing > 0:
+        heights = _cv2().GaussianBlur(heights, (0, 0), params.mesh_smoothing / terrain.spacing,
+                                      borderType=_cv2().BORDER_REFLECT)
+    step = params.mesh_decimation
+    heights = np.array(heights[::step, ::step], np.float64)
+    spacing = terrain.spacing * step
+    if params.mesh_noise > 0:
+        noise = lattice_noise(rng, heights.shape, params.mesh_noise_wavelength / spacing)
+        heights += params.mesh_noise * noise.astype(np.float64)
+    return Terrain(terrain.origin, spacing, heights, terrain.texture_spacing, terrain.albedo,
+                   terrain.boulders)

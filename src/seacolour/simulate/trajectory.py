@@ -174,3 +174,34 @@ def make_views(camera: Camera, rotations: np.ndarray, translations: np.ndarray,
     """Views named ``names`` with the given ``cam_from_world`` poses."""
     return [View(name, camera, np.array(r), np.array(t))
             for name, r, t in zip(names, rotations, translations, strict=True)]
+
+
+def perturb_views(views: list[View], params: SimulationParams,
+                  rng: np.random.Generator) -> tuple[list[View], np.ndarray, np.ndarray]:
+    """The poses an imperfect SfM would report: each view rotated and moved a little.
+
+    Each view's camera is turned by a random rotation vector and its centre moved by a
+    random vector, both with independent normal components scaled so that their RMS
+    magnitudes are ``pose_error_deg`` and ``pose_error_m``.
+
+    Returns
+    -------
+    views : list of View
+        The perturbed views (same names and camera).
+    rotation_error_deg : numpy.ndarray
+        ``(N,)`` angle of each view's rotation error (degrees).
+    centre_error : numpy.ndarray
+        ``(N, 3)`` world displacement of each view's centre (m).
+    """
+    from scipy.spatial.transform import Rotation
+
+    n = len(views)
+    turn = rng.standard_normal((n, 3)) * np.radians(params.pose_error_deg) / np.sqrt(3)
+    shift = rng.standard_normal((n, 3)) * params.pose_error_m / np.sqrt(3)
+    out = []
+    for view, rotvec, move in zip(views, turn, shift, strict=True):
+        # cam_from_world' = E^T cam_from_world: the camera frame turned by E in the world
+        rotation = Rotation.from_rotvec(rotvec).as_matrix().T @ view.rotation
+        centre = view.centre + move
+        out.append(View(view.name, view.camera, rotation, -rotation @ centre))
+    return out, np.degrees(np.linalg.norm(turn, axis=1)), shift

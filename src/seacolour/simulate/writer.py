@@ -21,18 +21,23 @@ from seacolour.sfm.model import Camera, View, write_colmap_text
 from seacolour.sfm.reconstruct import SFM_JSON
 from seacolour.simulate.params import PRESETS, SimulationParams
 from seacolour.simulate.render import (
+    AUTO_EXPOSURE_RANGE,
+    LUMINANCE,
     Frame,
     Renderer,
+    beam_constants,
     read_units_per_dn,
+    strobe_colours,
     strobe_geometry,
 )
-from seacolour.simulate.terrain import Terrain, bilinear, make_terrain
+from seacolour.simulate.terrain import Terrain, bilinear, make_terrain, survey_terrain
 from seacolour.simulate.trajectory import (
     SurveyPlan,
     camera_for_size,
     camera_poses,
     commanded_altitude,
     make_views,
+    perturb_views,
     plan_survey,
 )
 from seacolour.survey.io import write_bytes_atomic, write_float_tiff, write_image, write_range
@@ -108,7 +113,8 @@ def _check_args(out, preset, n_images, size, seed, progress) -> tuple[Path, Simu
 
 
 SURVEY_OUTPUTS = ("images", "ranges", "sfm", "mesh.ply")
-TRUTH_OUTPUTS = ("albedo", "ranges", "params.json", "a.tif")
+TRUTH_OUTPUTS = ("albedo", "ranges", "params.json", "a.tif", "sfm", "mesh.ply", "snow",
+                 "exposure.json", "lighting.json")
 
 
 def _check_folder(path: Path, name: str, overwrite: bool) -> None:
@@ -143,20 +149,36 @@ def simulate_survey(out: str | os.PathLike, *, preset: str | SimulationParams = 
         OUT/images/<stem>.png        16-bit PNG RGB: 12-bit linear counts stored MSB-aligned
                                      (count * 16), so read_image's default scaling reads them
         OUT/ranges/<stem>.tif        float32 Euclidean range, NaN = miss (if write_ranges)
-        OUT/sfm/                     COLMAP text model: PINHOLE camera, true poses, sparse
-                                     surface points with their observations
-        OUT/mesh.ply                 the terrain mesh that was rendered (albedo vertex colours)
+        OUT/sfm/                     COLMAP text model: PINHOLE camera, poses (true unless
+                                     pose_error_*), sparse surface points (true positions)
+                                     with their true observations
+        OUT/mesh.ply                 the terrain mesh that was rendered (albedo vertex
+                                     colours), or its imperfect reconstruction (mesh_*)
         OUT-truth/albedo/<stem>.tif  float32 RGB true albedo seen by each pixel, 0 on a miss
         OUT-truth/ranges/<stem>.tif  the true range maps
+        OUT-truth/sfm/               the same COLMAP model with the true poses
+        OUT-truth/mesh.ply           the true mesh, where OUT/mesh.ply is not it
         OUT-truth/params.json        everything needed to interpret the simulation
+        OUT-truth/exposure.json      per image stem, its gain relative to the fixed gain
+                                     (auto-exposure; all 1 without)
+        OUT-truth/lighting.json      strobes (position, axis, colour, power ratio, beam),
+                                     ambient light and its strength per image, and the
+                                     marine snow particles per image
+        OUT-truth/snow/<stem>.png    8-bit share of each pixel covered by marine snow
+                                     (marine_snow > 0 only)
         OUT-truth/a.tif              eq7 model only: float32 (H, W, 3) true a(u, v, λ)
+
+    ``OUT/ranges`` are cast on ``OUT/mesh.ply`` from the poses in ``OUT/sfm`` (what a
+    survey's own reconstruction gives), so they are the true ranges unless ``mesh_*`` or
+    ``pose_error_*`` make the reconstruction imperfect.
 
     In ``params.json``: ``params`` (:class:`SimulationParams` as a dict), ``preset``,
     ``seed``, ``n_images``, ``size``, ``camera`` (COLMAP model and parameters),
-    ``attenuation`` (b per RGB channel, 1/m), ``exposure_gain``, ``strobes`` (camera-frame
-    positions and axes), ``units`` (how image values relate to counts), ``terrain`` (extent,
-    spacing, boulders, per-channel mean albedo), ``trajectory`` and, per image, ``images``
-    (centre, altitude above the seafloor below the camera, transect, attitude jitter). For
+    ``attenuation`` (b per RGB channel, 1/m), ``exposure_gain`` (the fixed gain),
+    ``strobes`` (camera-frame positions and axes), ``units`` (how image values relate to
+    counts), ``terrain`` (extent, spacing, boulders, per-channel mean albedo),
+    ``trajectory`` and, per image, ``images`` (true centre, altitude above the seafloor
+    below the camera, transect, attitude jitter, the error of its pose in ``sfm/``). For
     the eq7 model, ``eq7`` holds ``b`` and ``c`` (per RGB channel), the formula of a, its
     map ``a_map: "a.tif"`` and the noise variance; an image is then exactly
     ``a·albedo·exp(-b·range) + c`` plus sensor noise, with a and c in the units
@@ -169,7 +191,9 @@ def simulate_survey(out: str | os.PathLike, *, preset: str | SimulationParams = 
         The survey folder; must be empty or absent unless ``overwrite``.
     preset : str or SimulationParams
         A key of :data:`PRESETS` (``"default"``: physical strobe model; ``"eq7"``: Eq. 7
-        exactly, less noise), or the parameters themselves.
+        exactly, less noise; ``"biased"``: red crusts on boulder tops; ``"field"``: unequal
+        reflector strobes, sunlight, marine snow, auto-exposure and imperfect SfM), or the
+        parameters themselves.
     n_images : int
         Number of images (at least 2); the surveyed area grows with it.
     size : (int, int)
@@ -178,7 +202,8 @@ def simulate_survey(out: str | os.PathLike, *, preset: str | SimulationParams = 
     seed : int
         Seeds everything (terrain, albedo, trajectory, noise): same seed, same bytes.
     write_ranges : bool
-        Also write ``OUT/ranges`` (the truth copy is always written).
+        Also write ``OUT/ranges``, the survey's range maps (the true ones, in
+        ``OUT-truth/ranges``, are always written).
     progress : callable, optional
         Called as ``progress(done, n_images)`` after each image.
     overwrite : bool
@@ -208,19 +233,35 @@ def simulate_survey(out: str | os.PathLike, *, preset: str | SimulationParams = 
     points, colors = sample_surface_points(scene, params.points_per_image * n_images,
                                            np.random.default_rng(scene.streams[4]))
     noise_streams = scene.streams[5].spawn(n_images)
+    # The field effects draw from a stream of their own, so the other presets keep theirs.
+    effect_streams, pose_stream, mesh_stream = scene.streams[6].spawn(3)
+    effect_streams = effect_streams.spawn(n_images)
     shift = 16 - params.bit_depth
+    survey = survey_terrain(scene.terrain, params, np.random.default_rng(mesh_stream))
+    survey_caster = None if survey is scene.terrain else RayCaster(survey.vertices,
+                                                                   survey.faces)
+    survey_views, rotation_error, centre_error = perturb_views(
+        scene.views, params, np.random.default_rng(pose_stream))
+    exact_poses = params.pose_error_deg == 0 and params.pose_error_m == 0
+    if exact_poses:
+        survey_views = scene.views
+    exact = exact_poses and survey_caster is None
 
-    def render_and_write(k: int) -> np.ndarray:
+    def render_and_write(k: int) -> Frame:
         view = scene.views[k]
-        frame = renderer.render(view, np.random.default_rng(noise_streams[k]))
-        _write_frame(out, truth, view.stem, frame, shift, write_ranges)
-        return frame.ranges
+        frame = renderer.render(view, np.random.default_rng(noise_streams[k]),
+                                effect_streams[k])
+        seen = None if exact or not write_ranges else renderer.range_map(
+            survey_views[k], survey_caster or scene.caster)
+        _write_frame(out, truth, view.stem, frame, shift, write_ranges, seen)
+        return frame
 
     # Images render on threads: Embree holds the GIL, but the numba kernels, PNG and TIFF
     # encoding release it, so two images overlap well on two cores. Every image has its
     # own noise stream and results are consumed in order, so the output does not depend
     # on the scheduling.
     observations: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(len(points))]
+    per_image: list[tuple[float, float, int]] = []  # exposure, ambient strength, particles
     workers = _workers()
     pool = ThreadPoolExecutor(max_workers=workers)
     pending: deque = deque()  # a few images ahead of the one consumed: bounded memory
@@ -228,25 +269,90 @@ def simulate_survey(out: str | os.PathLike, *, preset: str | SimulationParams = 
         for k in track(range(n_images), n_images, progress):
             while len(pending) < 2 * workers and k + len(pending) < n_images:
                 pending.append(pool.submit(render_and_write, k + len(pending)))
-            _observe(scene.views[k], pending.popleft().result(), points, observations, k)
+            frame = pending.popleft().result()
+            # the true poses and ranges: the observations are where the points really are
+            _observe(scene.views[k], frame.ranges, points, observations, k)
+            per_image.append((frame.exposure, frame.ambient, frame.n_snow))
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 
     keep = [p for p, obs in enumerate(observations) if len(obs) >= 2]
-    write_colmap_text(out / "sfm", scene.views, points[keep], colors[keep],
-                      [observations[p] for p in keep])
+    tracks = [observations[p] for p in keep]
     # The simulated poses are metric: say so, as `seacolour sfm --scale-from` does.
-    write_bytes_atomic(out / "sfm" / SFM_JSON, (json.dumps(
-        {"units": "metres", "source": "seacolour simulate"}, indent=2) + "\n").encode())
-    vertex_colors = np.round(255 * scene.terrain.albedo_at(
-        scene.terrain.vertices[:, 0], scene.terrain.vertices[:, 1])).astype(np.uint8)
-    write_ply(out / "mesh.ply", scene.terrain.vertices, scene.terrain.faces, vertex_colors)
+    units = (json.dumps({"units": "metres", "source": "seacolour simulate"}, indent=2)
+             + "\n").encode()
+    for folder, views in ((out / "sfm", survey_views), (truth / "sfm", scene.views)):
+        write_colmap_text(folder, views, points[keep], colors[keep], tracks)
+        write_bytes_atomic(folder / SFM_JSON, units)
+    _write_mesh(out / "mesh.ply", survey)
+    if survey is not scene.terrain:
+        _write_mesh(truth / "mesh.ply", scene.terrain)
     if renderer.a_map is not None:
         write_float_tiff(truth / "a.tif", renderer.a_map)
+    stems = [view.stem for view in scene.views]
     meta = _metadata(params, preset, seed, n_images, size, scene, renderer,
-                     track_lengths=[len(observations[p]) for p in keep])
+                     track_lengths=[len(observations[p]) for p in keep],
+                     pose_errors=(rotation_error, centre_error) if not exact_poses else None,
+                     survey=survey)
     write_bytes_atomic(truth / "params.json", (json.dumps(meta, indent=1) + "\n").encode())
+    exposure = {stem: float(e) for stem, (e, _, _) in zip(stems, per_image, strict=True)}
+    write_bytes_atomic(truth / "exposure.json", (json.dumps(exposure, indent=1) + "\n"
+                                                 ).encode())
+    lighting = _lighting(params, renderer, stems, per_image)
+    write_bytes_atomic(truth / "lighting.json", (json.dumps(lighting, indent=1) + "\n"
+                                                 ).encode())
     return SimulationResult(out, truth, n_images, params)
+
+
+def _write_mesh(path: Path, terrain: Terrain) -> None:
+    vertex_colors = np.round(255 * terrain.albedo_at(
+        terrain.vertices[:, 0], terrain.vertices[:, 1])).astype(np.uint8)
+    write_ply(path, terrain.vertices, terrain.faces, vertex_colors)
+
+
+def _lighting(params: SimulationParams, renderer: Renderer, stems: list[str],
+              per_image: list[tuple[float, float, int]]) -> dict:
+    """``lighting.json``: the strobes as rendered, the ambient light, the auto-exposure."""
+    positions, axes = strobe_geometry(params)
+    colours = strobe_colours(params)
+    ring, ring_w, gain, edge, edge_w, _ = beam_constants(params)
+    if params.strobe_beam == "cos":
+        beam = {"profile": "cos", "formula": f"cos(a) ** {params.strobe_beam_exponent}"}
+    else:
+        beam = {"profile": "reflector",
+                "formula": ("(1 + G * exp(-(a - a_r)**2 / (2 * w_r**2))) / "
+                            "(1 + exp((a - a_e) / w_e)) / P0, a the angle from the axis"),
+                "a_r_deg": params.strobe_ring_deg, "w_r_deg": params.strobe_ring_width_deg,
+                "G": gain, "a_e_deg": params.strobe_edge_deg,
+                "w_e_deg": params.strobe_edge_width_deg,
+                "P0": float(beam_constants(params)[5])}
+    return {
+        "frame": "camera",
+        "strobes": [{"position": positions[k].tolist(), "axis": axes[k].tolist(),
+                     "power": float(params.strobe_power[k]),
+                     "colour": (colours[k] / params.strobe_power[k]).tolist()
+                     if params.strobe_power[k] > 0 else None,
+                     "output": colours[k].tolist()}
+                    for k in range(len(positions))],
+        "power_ratio": float(params.strobe_power[1] / params.strobe_power[0])
+        if params.strobe_power[0] > 0 else None,
+        "beam": beam,
+        "ambient": {"E_amb": list(params.ambient),
+                    "formula": ("I += exposure * E_amb * strength * albedo * max(0, n_z) "
+                                "* exp(-b * range) * cos(theta)**vignetting_exponent "
+                                "(read units at the fixed gain; world +z is up)"),
+                    "strength": {stem: float(a) for stem, (_, a, _) in zip(
+                        stems, per_image, strict=True)}},
+        "auto_exposure": {"target": params.auto_exposure_target,
+                          "meter": f"mean luminance {list(LUMINANCE)} at the fixed gain",
+                          "range": list(AUTO_EXPOSURE_RANGE),
+                          "noise_log_std": params.auto_exposure_noise,
+                          "fixed_gain": renderer.gain, "gains": "exposure.json"},
+        "marine_snow": {"mean_per_1360x1024": params.marine_snow,
+                        "particles": {stem: int(n) for stem, (_, _, n) in zip(
+                            stems, per_image, strict=True)},
+                        "masks": "snow/<stem>.png" if params.marine_snow > 0 else None},
+    }
 
 
 @dataclass(frozen=True)
@@ -268,11 +374,13 @@ def build_scene(params: SimulationParams, n_images: int, size: tuple[int, int],
     """Terrain, camera and poses of a simulation (no images rendered).
 
     Independent random streams (``numpy.random.SeedSequence(seed).spawn``) feed the plan,
-    terrain, altitude, attitude, sparse points and per-image noise, so the scene does not
-    depend on the image formation model: ``"default"`` and ``"eq7"`` with the same seed
-    show the same seafloor from the same poses.
+    terrain, altitude, attitude, sparse points, per-image noise and the field effects
+    (ambient strength, auto-exposure noise, marine snow, pose and mesh errors), so the scene
+    does not depend on the image formation model: ``"default"``, ``"eq7"`` and ``"field"``
+    with the same seed show the same seafloor from the same poses.
     """
-    streams = np.random.SeedSequence(seed).spawn(6)
+    # the seventh stream (field effects) was added later: the first six are unchanged
+    streams = np.random.SeedSequence(seed).spawn(7)
     rng = [np.random.default_rng(s) for s in streams[:4]]
     camera = camera_for_size(params, size)
     plan = plan_survey(params, camera, n_images, rng[0])
@@ -344,20 +452,30 @@ def _observe(view: View, ranges: np.ndarray, points: np.ndarray,
 
 
 def _write_frame(out: Path, truth: Path, stem: str, frame: Frame, shift: int,
-                 write_ranges: bool) -> None:
+                 write_ranges: bool, survey_ranges: np.ndarray | None = None) -> None:
+    """Write one image; ``survey_ranges``: the survey's own range map, if not the truth."""
     # The stored 16-bit words are count << shift; write_image rounds value * 65535, which
     # reproduces them exactly from float32 value = word / 65535.
     words = (frame.counts.astype(np.uint32) << shift).astype(np.float32)
     write_image(out / "images" / f"{stem}.png", words / np.float32(65535.0), "png16")
     true_ranges = write_range(truth / "ranges" / f"{stem}.tif", frame.ranges)
-    if write_ranges:  # the same bytes: copying them is cheaper than compressing again
+    if write_ranges and survey_ranges is not None:
+        write_range(out / "ranges" / f"{stem}.tif", survey_ranges)
+    elif write_ranges:  # the same bytes: copying them is cheaper than compressing again
         write_bytes_atomic(out / "ranges" / f"{stem}.tif", true_ranges.read_bytes())
     write_float_tiff(truth / "albedo" / f"{stem}.tif", frame.albedo)
+    if frame.snow is not None:
+        import cv2
+
+        mask = np.round(255 * np.clip(frame.snow, 0, 1)).astype(np.uint8)
+        write_bytes_atomic(truth / "snow" / f"{stem}.png", cv2.imencode(".png", mask)[1]
+                           .tobytes())
 
 
 def _metadata(params: SimulationParams, preset, seed: int, n_images: int,
               size: tuple[int, int], scene: Scene, renderer: Renderer,
-              track_lengths: list[int]) -> dict:
+              track_lengths: list[int], pose_errors: tuple[np.ndarray, np.ndarray] | None,
+              survey: Terrain) -> dict:
     positions, axes = strobe_geometry(params)
     terrain = scene.terrain
     unit = read_units_per_dn(params.bit_depth)
@@ -382,13 +500,21 @@ def _metadata(params: SimulationParams, preset, seed: int, n_images: int,
             "range": "m, Euclidean from the camera centre",
         },
         "strobes": {"frame": "camera", "positions": positions.tolist(), "axes": axes.tolist(),
-                    "beam": f"cos(angle from axis) ** {params.strobe_beam_exponent}"},
+                    "colours": strobe_colours(params).tolist(),
+                    "beam": (f"cos(angle from axis) ** {params.strobe_beam_exponent}"
+                             if params.strobe_beam == "cos" else
+                             "reflector (ring and soft edge; lighting.json)")},
         "terrain": {
             "extent": list(terrain.extent), "grid_spacing": terrain.spacing,
             "grid_shape": list(terrain.heights.shape),
             "texture_spacing": terrain.texture_spacing,
             "height_range": [float(terrain.heights.min()), float(terrain.heights.max())],
             "albedo_mean": terrain.albedo.reshape(-1, 3).mean(axis=0).tolist(),
+            "survey_mesh": {"grid_spacing": survey.spacing,
+                            "grid_shape": list(survey.heights.shape),
+                            "smoothing_sigma": params.mesh_smoothing,
+                            "noise_std": params.mesh_noise,
+                            "truth": "mesh.ply" if survey is not terrain else "OUT/mesh.ply"},
             "n_boulders": len(terrain.boulders),
             "boulders": {"columns": ["x", "y", "radius", "height"],
                          "rows": np.round(terrain.boulders, 4).tolist()},
@@ -411,6 +537,10 @@ def _metadata(params: SimulationParams, preset, seed: int, n_images: int,
                                                    scene.plan.line, scene.attitude_deg,
                                                    strict=True)],
     }
+    if pose_errors is not None:
+        for image, angle, move in zip(meta["images"], *pose_errors, strict=True):
+            image["sfm_rotation_error_deg"] = float(angle)
+            image["sfm_centre_error_m"] = move.tolist()
     if params.model == "eq7":
         meta["eq7"] = {
             "formula": "I = a(u, v, λ) * albedo * exp(-b(λ) * range) + c(λ)",
