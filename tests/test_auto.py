@@ -172,3 +172,25 @@ def test_natural_target_keeps_the_level_and_clips_almost_nothing(sim_survey, tmp
         means.append(float(out.mean()))
     assert np.mean(black) < 0.01 and max(black) < 0.03  # 15% with the raw contrast
     assert np.mean(means) == pytest.approx(level, rel=0.15)
+
+
+def test_an_unrecorded_auto_exposure_that_hides_the_altitude_is_said(sim_survey, tmp_path):
+    """Each frame scaled to one mean level, as a camera's auto-exposure does: the frames'
+    brightness no longer falls with their range while the tracks' still does, and the fit
+    says so with both numbers; the fixed-exposure survey gets no such line."""
+    survey = _copy(sim_survey.survey, tmp_path / "s")
+    for image in sorted((survey / "images").iterdir()):
+        raw = cv2.imread(str(image), cv2.IMREAD_UNCHANGED).astype(np.float64)
+        cv2.imwrite(str(image), np.clip(raw * (12000.0 / raw.mean()), 0, 65535).astype(np.uint16))
+    notes = {}
+    for name, root in (("fixed", sim_survey.survey), ("auto", survey)):
+        path = fit_survey(root, mode="pixel", out=tmp_path / f"{name}.npz")
+        exposure = load_model(path).exposure
+        notes[name] = " ".join(load_model(path).survey["assumptions"])
+        assert exposure.range_power > 1.75  # strobe-lit either way
+        if name == "fixed":
+            assert exposure.frame_power > 0.5 * exposure.range_power
+        else:
+            assert abs(exposure.frame_power) < 0.5
+    assert "auto-exposure" not in notes["fixed"]
+    assert "unrecorded auto-exposure?" in notes["auto"]

@@ -8,8 +8,15 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from seacolour.correct import SPREAD_RATIO, CorrectionParams, correct_image, correction_params
+from seacolour.correct import (
+    SPREAD_RATIO,
+    CorrectionParams,
+    correct_image,
+    correction_params,
+    fill_ranges,
+)
 from seacolour.fit import fit_attenuation
+from seacolour.rangemap import depth_edges
 from seacolour.stats import SurveyStats, accumulate
 
 EDGES = np.linspace(1.5, 3.5, 33)
@@ -86,7 +93,10 @@ def _range_correlation(out, ranges):
 @pytest.mark.parametrize("grid", [1, 3])
 def test_attenuation_mode_removes_range_dependence(survey, grid):
     images, ranges, stats = survey
-    tol = 0.01
+    # b and c are the image's (Eq. 7), so a pixel's own samples no longer fix its curve's
+    # mean exactly: its corrected mean carries their sampling noise, 0.16 / sqrt(800) =
+    # 0.006; allow 3.5 sigma at the worst pixel.
+    tol = 0.02
     if grid != 1:
         # Cells pool pixels of different gain, and the edge pixels hold their cell's value:
         # judge the grid on a gain that varies ~0.1% per pixel, as real vignetting does
@@ -127,20 +137,49 @@ def test_attenuation_mode_removes_range_dependence(survey, grid):
     assert np.abs(_range_correlation(pixel.astype(np.float64), ranges)).min() > 0.5
 
 
-def test_unknown_range_uses_pixel_grey_world(survey):
+def test_unknown_range_is_filled_from_the_neighbours(survey):
     images, ranges, stats = survey
     # one target for both: the fallback is Eq. 15 with the mode's own target
     att = correction_params(stats, "attenuation", target_mean=0.5, target_std=0.16)
     pix = correction_params(stats, "pixel", target_mean=0.5, target_std=0.16)
     image = images[0]
-    partial = ranges[0].copy()
-    partial[:3] = np.nan
+    smooth = np.full((8, 12), 2.4, np.float32) + np.linspace(0, 0.2, 12, dtype=np.float32)
+    partial = smooth.copy()
+    partial[:3, :4] = np.nan
+    filled = fill_ranges(partial)
+    assert np.isfinite(filled).all()
+    np.testing.assert_array_equal(filled[3:], smooth[3:])
+    # The hole takes the range of its surroundings (in a corner, a blend of the ranges
+    # around it), and the attenuation correction there.
+    assert np.abs(filled[:3, :4] - smooth[:3, :4]).max() < 0.1
     out = correct_image(image, partial, att)
+    assert_array_equal(out, correct_image(image, filled, att))
+    # Closer to the correction with the true ranges than Eq. 15 there (which ignores range).
+    truth = correct_image(image, smooth, att)[:3, :4]
+    err_fill = np.abs(out[:3, :4] - truth).mean()
+    err_pixel = np.abs(correct_image(image, None, pix)[:3, :4] - truth).mean()
+    assert err_fill < 0.5 * err_pixel, (err_fill, err_pixel)
+    # No range map, or no known range in it: Eq. 15 everywhere.
     ref = correct_image(image, None, pix)
-    assert_array_equal(out[:3], ref[:3])
-    assert not np.allclose(out[3:], ref[3:])
-    # No range map at all: Eq. 15 everywhere.
     assert_array_equal(correct_image(image, None, att), ref)
+    assert_array_equal(correct_image(image, np.full((8, 12), np.nan, np.float32), att), ref)
+    assert fill_ranges(np.zeros((3, 3))) is None
+
+
+def test_depth_edges_take_the_range_of_their_surroundings():
+    # A far seabed (3 m) behind a near boulder (2 m) whose silhouette in the range map is
+    # smeared over a pixel column at 2.5 m: the edge band is refilled from both sides, so
+    # no pixel keeps a range no surface has.
+    r = np.full((20, 30), 3.0, np.float32)
+    r[:, :14] = 2.0
+    r[:, 14] = 2.5
+    out = fill_ranges(r)
+    band = depth_edges(r)
+    assert band[:, 12:17].all() and not band[:, :10].any() and not band[:, 20:].any()
+    np.testing.assert_array_equal(out[~band], r[~band])
+    assert (out[band] >= 2.0).all() and (out[band] <= 3.0).all()
+    # Smooth across the band: no step larger than the jump spread over its width.
+    assert np.abs(np.diff(out, axis=1)).max() < 0.5
 
 
 def test_fallback_cells_use_pixel_grey_world(survey):
@@ -251,3 +290,71 @@ def test_validation(survey):
                          pixel_std=params.pixel_std, fit=fit_attenuation(small))
     with pytest.raises(ValueError, match="pixel_mean must be an array of shape"):
         dataclasses.replace(params, pixel_mean=params.pixel_mean[:2])
+
+
+def test_a_hole_in_the_range_map_leaves_no_step():
+    # A flat-albedo image of a tilted seabed with a 20 px hole in its range map: the
+    # correction runs on across the hole (inpainted ranges) instead of switching to Eq. 15
+    # there, which leaves a step at the hole's border.
+    h, w = 48, 64
+    images, ranges = make_survey(n_images=300, h=h, w=w, seed=23, vignetting=0.05)
+    stats = gather(images, ranges, grid=4)
+    params = correction_params(stats, "attenuation", target_mean=0.5, target_std=0.16)
+    vv, uu = np.mgrid[0:h, 0:w]
+    d = (2.2 + 0.01 * uu + 0.005 * vv).astype(np.float32)
+    a = (0.9 * (1.0 - 0.05 * (((vv - h / 2) / h) ** 2 + ((uu - w / 2) / w) ** 2)))[..., None]
+    image = (a * np.array([1.0, 0.8, 0.6]) * np.exp(-B_TRUE * d[..., None])
+             + C_TRUE).astype(np.float32)
+    holed = d.copy()
+    holed[14:34, 22:42] = np.nan
+    whole = correct_image(image, d, params).astype(np.float64)
+    filled = correct_image(image, holed, params).astype(np.float64)
+    # Step across the hole's left and right borders, against the image's own variation.
+    rows = slice(14, 34)
+
+    def step(out):
+        return max(np.abs(out[rows, 22] - out[rows, 21]).max(),
+                   np.abs(out[rows, 42] - out[rows, 41]).max())
+
+    base = np.abs(np.diff(whole, axis=1)).max()
+    assert step(filled) < base + 0.005
+    assert np.abs(filled - whole).max() < 0.03
+    # Eq. 15 inside the hole (what a pixel of unknown range got before) steps far more.
+    pix = correct_image(image, None, params.with_mode("pixel"), target_mean=0.5,
+                        target_std=0.16).astype(np.float64)
+    old = whole.copy()
+    old[14:34, 22:42] = pix[14:34, 22:42]
+    assert step(old) > 5 * step(filled) and step(old) > 0.02
+
+
+def test_a_misplaced_silhouette_leaves_no_halo(monkeypatch):
+    # A boulder top at 2.2 m on a seabed at 3.2 m; the range map's silhouette (an imperfect
+    # mesh) sits 2 px off the image's, so two columns of seabed get the boulder's range.
+    import seacolour.correct as correct_module
+
+    h, w = 48, 64
+    images, ranges = make_survey(n_images=300, h=h, w=w, seed=24, vignetting=0.05)
+    params = correction_params(gather(images, ranges, grid=4), "attenuation",
+                               target_mean=0.5, target_std=0.16)
+    vv, uu = np.mgrid[0:h, 0:w]
+    true = np.where(uu < 30, 2.2, 3.2).astype(np.float32)
+    a = (0.9 * (1.0 - 0.05 * (((vv - h / 2) / h) ** 2 + ((uu - w / 2) / w) ** 2)))[..., None]
+    image = (a * np.array([1.0, 0.8, 0.6]) * np.exp(-B_TRUE * true[..., None])
+             + C_TRUE).astype(np.float32)
+    misplaced = np.where(uu < 32, 2.2, 3.2).astype(np.float32)
+    ideal = correct_image(image, true, params).astype(np.float64)
+    masked = correct_image(image, misplaced, params).astype(np.float64)
+    monkeypatch.setattr(correct_module, "fill_ranges", lambda r: r)  # ranges as they are
+    unmasked = correct_image(image, misplaced, params).astype(np.float64)
+    band = slice(26, 36)
+    err_masked = np.abs(masked[:, band] - ideal[:, band]).mean()
+    err_unmasked = np.abs(unmasked[:, band] - ideal[:, band]).mean()
+    # The halo is the clipped band: seabed corrected at the boulder's range saturates.
+    # Refilled from their surroundings, the edge pixels take ranges between the two
+    # surfaces', so none is clipped (measured 0 against 6.7% of the band) and the error
+    # there is no larger. (No range fill recovers the true silhouette: the error stays.)
+    def clipped(out):
+        return float(((out[:, band] <= 0) | (out[:, band] >= 1)).mean())
+
+    assert clipped(unmasked) > 0.05 and clipped(masked) == 0.0
+    assert err_masked <= err_unmasked, (err_masked, err_unmasked)

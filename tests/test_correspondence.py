@@ -171,6 +171,29 @@ def test_the_fall_off_with_range_is_measured_and_kept_out_of_the_gains(power):
         assert fit.gain("i3", free=True) == fit.free_gains["i3"]
 
 
+@pytest.mark.parametrize("auto", [False, True])
+def test_an_auto_exposure_that_hides_the_fall_off_between_frames_is_measured(auto):
+    """Strobe-like lighting (d^-2.5), frames from 1.5-3.5 m: at a fixed exposure the frames'
+    own brightness falls as the tracks do; a camera exposing each frame to one mean level
+    holds it flat, and frame_power shows it (the tracks' fall-off is the same)."""
+    rng = np.random.default_rng(5)
+    n_images, per_image = 30, 200
+    altitude = rng.uniform(1.5, 3.5, n_images)
+    point = np.concatenate([np.arange(i * 100, i * 100 + per_image) for i in range(n_images)])
+    image = np.repeat(np.arange(n_images), per_image)
+    d = altitude[image] * rng.uniform(0.9, 1.2, len(point))
+    y = 0.5 * rng.uniform(0.2, 0.8, point.max() + 1)[point] * d ** -2.5
+    if auto:  # each frame scaled to a mean of 0.2 (and 3% noise)
+        frame_mean = np.bincount(image, y) / per_image
+        y *= (0.2 / frame_mean * np.exp(rng.normal(0, 0.03, n_images)))[image]
+    fit = fit_exposure(y[:, None] * np.ones(3), point, image,
+                       [f"i{k}" for k in range(n_images)],
+                       covariates=np.column_stack([np.log(d), d]), range_terms=(0, 1))
+    assert fit.range_power == pytest.approx(2.5, abs=0.3)
+    assert fit.frame_power == pytest.approx(0.0 if auto else 2.5, abs=0.3)
+    assert ExposureFit.from_dict(fit.to_dict()).frame_power == pytest.approx(fit.frame_power)
+
+
 def test_exposure_fit_survives_its_serialisation():
     fit = ExposureFit({"a": 0.5, "b": 2.0}, "correspondences", 10, 0.1, (), 2.0, True, 2.2,
                       {"a": 0.6, "b": 1.6})

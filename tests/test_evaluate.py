@@ -414,3 +414,30 @@ def test_true_albedo_is_consistent_and_raw_images_are_not(simulated):
     assert albedo["albedo_r2"]["mean"] > 0.999 > raw["albedo_r2"]["mean"]
     assert albedo["inconsistency_index"]["mean"] < 0.05
     assert raw["inconsistency_index"]["mean"] > 5 * albedo["inconsistency_index"]["mean"]
+
+
+def test_with_the_true_geometry_in_the_truth_folder_the_mesh_index_ignores_sfm_errors(
+        sim_survey, tmp_path):
+    """A survey whose own poses are off (3 cm per image) scores worse on its own geometry;
+    with the true sfm/ and ranges/ in the truth folder (as the simulator writes them) it
+    scores as the exact survey does."""
+    from seacolour.sfm.model import read_model
+
+    survey = tmp_path / "survey"
+    shutil.copytree(sim_survey.survey, survey, symlinks=True)
+    rng = np.random.default_rng(1)
+    views = [View(v.name, v.camera, v.rotation, v.translation + rng.normal(0, 0.03, 3))
+             for v in read_model(sim_survey.survey / "sfm")]
+    shutil.rmtree(survey / "sfm")
+    write_colmap_text(survey / "sfm", views)
+    truth = tmp_path / "truth"
+    truth.mkdir()
+    (truth / "albedo").symlink_to(sim_survey.truth / "albedo")
+    plain = evaluate_survey(survey, survey / "images", truth)["inconsistency_index"]["mean"]
+    exact = evaluate_survey(sim_survey.survey, survey / "images", truth)
+    shutil.copytree(sim_survey.survey / "sfm", truth / "sfm")
+    shutil.copytree(sim_survey.survey / "ranges", truth / "ranges")
+    with_truth = evaluate_survey(survey, survey / "images", truth)
+    assert with_truth["inconsistency_index"]["mean"] == pytest.approx(
+        exact["inconsistency_index"]["mean"], rel=1e-6)
+    assert plain > 1.05 * exact["inconsistency_index"]["mean"]

@@ -83,7 +83,7 @@ def test_fit_agrees_with_scipy_least_squares_on_raw_samples():
     b_true = np.array([1.1, 0.8, 0.6])
     c_true = np.array([0.02, 0.03, 0.04])
     stats, raw_d, raw_i = eq7_survey(rng, 2000, a_true, b_true, c_true, 0.1, keep=True)
-    fit = fit_attenuation(stats)
+    fit = fit_attenuation(stats, share="cell")
     assert fit.fitted.all()
     d_grid = np.linspace(1.5, 3.5, 41)
     for v in range(h):
@@ -126,7 +126,7 @@ def test_fallback_few_samples_gets_cell_grey_world():
     rng = np.random.default_rng(13)
     a_true = np.full((4, 6, 3), 0.7)
     stats = eq7_survey(rng, 5, a_true, np.array([1.0, 0.8, 0.6]), np.zeros(3), 0.2, grid=2)
-    fit = fit_attenuation(stats)
+    fit = fit_attenuation(stats, share="cell")
     assert (fit.reason == 1).all()
     assert fit.diagnostics == {"fitted": 0, "few_samples": 2 * 3 * 3, "narrow_range": 0,
                                "bound": 0, "degenerate": 0}
@@ -151,11 +151,11 @@ def test_fallback_narrow_range():
         ranges[0, 0] = rng.choice([2.0, 2.07, 2.14, 2.21])
         ranges[1, 1] = rng.choice([1.6, 2.5, 3.4])
         accumulate(stats, img, ranges)
-    fit = fit_attenuation(stats)
+    fit = fit_attenuation(stats, share="cell", min_spread=0.25)
     assert (fit.reason == 2).all()
     assert fit.diagnostics["narrow_range"] == 27
     # A looser spread requirement lets the 4-bin pixel through to the fit.
-    loose = fit_attenuation(stats, min_spread=0.1)
+    loose = fit_attenuation(stats, share="cell", min_spread=0.1)
     assert (loose.reason[0, 0] != 2).all() and (loose.reason[1, 1] == 2).all()
 
 
@@ -175,7 +175,7 @@ def test_fallback_degenerate_when_intensity_grows_with_range():
     bins_used = list(range(0, 32, 4))
     centres = 0.5 * (EDGES[:-1] + EDGES[1:])
     stats = _binned_stats([0.1 + 0.1 * centres[k] for k in bins_used], bins_used)
-    fit = fit_attenuation(stats)
+    fit = fit_attenuation(stats, share="cell")
     assert (fit.reason == 4).all()
     assert fit.diagnostics["degenerate"] == 3
     assert np.isfinite(fit.a_star).all() and (fit.a_star > 0).all()
@@ -186,11 +186,11 @@ def test_fallback_bound_with_poor_fit():
     # it, so b ends on its upper bound with a poor R^2.
     bins_used = list(range(0, 32, 4))
     stats = _binned_stats([0.9] + [0.1] * 7, bins_used)
-    fit = fit_attenuation(stats, b_bounds=(0.0, 0.5))
+    fit = fit_attenuation(stats, share="cell", b_bounds=(0.0, 0.5))
     assert (fit.reason == 3).all(), fit.reason
     assert fit.diagnostics["bound"] == 3
     # With the default bounds the same data are fitted (steep b, good R^2).
-    steep = fit_attenuation(stats)
+    steep = fit_attenuation(stats, share="cell")
     assert (steep.reason == 0).all() and (steep.b > 2).all()
 
 
@@ -259,8 +259,13 @@ def degenerate_surveys(draw):
 @given(degenerate_surveys())
 def test_fit_is_finite_and_within_bounds_for_any_input(case):
     stats, b_hi, min_count, min_bins = case
-    fit = fit_attenuation(stats, b_bounds=(0.0, b_hi), min_count=min_count, min_bins=min_bins,
-                          min_spread=0.0)
+    for share in ("image", "cell"):
+        _check_any_fit(fit_attenuation(stats, share=share, b_bounds=(0.0, b_hi),
+                                       min_count=min_count, min_bins=min_bins, min_spread=0.0),
+                       stats, b_hi)
+
+
+def _check_any_fit(fit, stats, b_hi):
     for name in ("a_star", "b", "c", "sigma_r", "r2"):
         values = getattr(fit, name)
         assert values.dtype == np.float32 and np.isfinite(values).all(), name
@@ -485,8 +490,8 @@ EDGES_WIDE = np.linspace(1.2, 3.8, 27)
 
 def test_robust_fit_resists_colour_at_a_biased_range():
     stats = _biased_stats()
-    plain = fit_attenuation(stats)
-    robust = fit_attenuation(stats, robust=True)
+    plain = fit_attenuation(stats, share="cell")
+    robust = fit_attenuation(stats, share="cell", robust=True)
     assert robust.options["robust"] and not plain.options["robust"]
     red_plain = np.median(plain.b[plain.fitted[..., 0], 0])
     red_robust = np.median(robust.b[robust.fitted[..., 0], 0])
@@ -534,13 +539,142 @@ def test_non_negative_offset_keeps_corrected_contrast_from_drifting_with_range(s
     from seacolour.pipeline import survey_stats
     from seacolour.survey.contract import discover_survey
 
+    # Per cell, where b and c are free to bend each cell's curve (with b, c shared across
+    # the image, measured: drift 0.22/0.16/0.06 with c >= 0, the curve being one for all).
     stats = survey_stats(discover_survey(sim_survey.survey).items).stats
-    physical = fit_attenuation(stats)
+    physical = fit_attenuation(stats, share="cell")
     assert physical.options["c_bounds"] == [0.0, 1.0] and physical.c.min() >= 0
-    free = fit_attenuation(stats, c_bounds=(-1.0, 1.0))
+    free = fit_attenuation(stats, share="cell", c_bounds=(-1.0, 1.0))
     assert free.c.min() < 0
     drift = {name: np.abs(s[:, 0] - s[:, 2]) for name, s in
              (("physical", _contrast_by_range(sim_survey, stats, physical)),
               ("free", _contrast_by_range(sim_survey, stats, free)))}
     assert drift["physical"].max() < 0.12
     assert drift["physical"].sum() < 0.4 * drift["free"].sum()
+
+
+# ------------------------------------------------------------------ shared b, c (Eq. 7)
+
+def test_shared_fit_recovers_eq7_better_than_cells_alone():
+    # 40 images: each pixel has few samples to pin three parameters of its own, but b and
+    # c are the image's (Eq. 7), and a* per pixel is then one linear parameter.
+    rng = np.random.default_rng(30)
+    h, w = 12, 16
+    a_true = vignetted_gain(h, w)
+    b_true = np.array([0.9, 0.5, 0.3])
+    c_true = np.array([0.01, 0.02, 0.03])
+    stats = eq7_survey(rng, 40, a_true, b_true, c_true, 0.15)
+    shared = fit_attenuation(stats)
+    cell = fit_attenuation(stats, share="cell")
+    assert shared.options["share"] == "image" and shared.fitted.all()
+    # One b and c per channel, within a few % of the truth (of the signal for c).
+    for name in ("b", "c"):
+        values = getattr(shared, name).reshape(-1, 3)
+        assert_allclose(values, values[:1].repeat(len(values), axis=0))
+    assert np.abs(shared.b[0, 0] / b_true - 1).max() < 0.06
+    assert (np.abs(shared.c[0, 0] - c_true) / a_true.mean(axis=(0, 1))).max() < 0.03
+    a_err = np.median(np.abs(shared.a_star / a_true - 1))
+    assert a_err < 0.04
+    # Per cell the same samples leave a* (traded off against b and c) several times worse.
+    assert np.median(np.abs(cell.a_star / a_true - 1)) > 3 * a_err
+    assert np.abs(np.median(shared.sigma_r, axis=(0, 1)) / 0.15 - 1).max() < 0.15
+
+
+def test_shared_fit_shrinks_unsampled_cells_to_their_neighbours():
+    rng = np.random.default_rng(31)
+    h, w, grid = 24, 32, 4
+    a_true = vignetted_gain(h, w)
+    b_true = np.array([0.9, 0.5, 0.3])
+    stats = eq7_survey(rng, 60, a_true, b_true, np.full(3, 0.01), 0.1, grid=grid)
+    # Take every range sample out of one cell and most out of its neighbour.
+    stats.bin_moments[2, 3] = 0.0
+    stats.bin_moments[2, 4, 1:] = 0.0
+    fit = fit_attenuation(stats)
+    assert fit.fitted.all()  # no hard fallback anywhere
+    cell_a = a_true.reshape(6, 4, 8, 4, 3).mean(axis=(1, 3))
+    # The empty cell takes its neighbourhood's a* (at the lighting's peak, a little below
+    # it), the thin one its own few samples pulled toward the neighbours: both close to the
+    # smooth truth, no seam.
+    for r, col in ((2, 3), (2, 4)):
+        assert np.abs(fit.a_star[r, col] / cell_a[r, col] - 1).max() < 0.08
+    assert np.abs(np.diff(fit.a_star[2, 2:6], axis=0)).max() < 0.05
+
+
+def test_shared_fit_scales_with_the_unit_of_range():
+    rng = np.random.default_rng(32)
+    h, w = 6, 8
+    a_true = vignetted_gain(h, w)
+    stats = eq7_survey(rng, 150, a_true, np.array([0.9, 0.5, 0.3]), np.full(3, 0.02), 0.1)
+    k = 7.3
+    scaled = SurveyStats.empty(h, w, EDGES * k)
+    scaled.bin_moments[:] = stats.bin_moments
+    scaled.bin_moments[..., 1] *= k
+    scaled.bin_moments[..., 2] *= k * k
+    metres, units = fit_attenuation(stats), fit_attenuation(scaled)
+    # The default b bound and spread requirement follow the unit.
+    assert_allclose(units.options["b_bounds"][1], metres.options["b_bounds"][1] / k)
+    assert_allclose(units.options["min_spread"], metres.options["min_spread"] * k)
+    assert_allclose(units.b, metres.b / k, rtol=1e-4)
+    for name in ("a_star", "c", "sigma_r"):
+        assert_allclose(getattr(units, name), getattr(metres, name), rtol=1e-4, atol=1e-6)
+
+
+def test_shared_fit_resists_a_few_percent_of_outlying_bins(monkeypatch):
+    import seacolour.fit as fit_module
+
+    rng = np.random.default_rng(33)
+    h, w = 12, 16
+    a_true = vignetted_gain(h, w)
+    b_true = np.array([0.9, 0.5, 0.3])
+    stats = eq7_survey(rng, 60, a_true, b_true, np.full(3, 0.01), 0.1)
+    # Bright specks (marine snow, fish) in 3% of the bins, most of them at the nearest
+    # ranges, lift those bin means by 0.3 in every channel.
+    n = stats.bin_moments[..., 0]
+    occupied = np.argwhere(n > 0)
+    near = occupied[occupied[:, 2] < 16]
+    hit = near[rng.choice(len(near), int(0.03 * len(occupied)), replace=False)]
+    for v, u, k in hit:
+        rec = stats.bin_moments[v, u, k]
+        mean = rec[3:6] / rec[0]
+        rec[6:9] += rec[0] * ((mean + 0.3) ** 2 - mean**2)
+        rec[3:6] += 0.3 * rec[0]
+    robust = fit_attenuation(stats)
+    monkeypatch.setattr(fit_module, "_SHARED_ITERATIONS", 0)  # least squares, no Huber
+    plain = fit_attenuation(stats)
+    err_robust = np.abs(robust.b[0, 0] / b_true - 1)
+    err_plain = np.abs(plain.b[0, 0] / b_true - 1)
+    # Huber's loss bounds each bin's pull: measured 1/5/14% against 3/14/59% (R/G/B).
+    assert err_robust.max() < 0.2 and err_plain.max() > 0.4, (err_robust, err_plain)
+    assert (err_robust[1:] < 0.5 * err_plain[1:]).all(), (err_robust, err_plain)
+
+
+def test_shared_fit_flat_data_falls_back():
+    rng = np.random.default_rng(34)
+    stats = SurveyStats.empty(3, 4, EDGES)
+    for _ in range(400):
+        image = rng.uniform(0.3, 0.5, (3, 4, 3)).astype(np.float32)
+        accumulate(stats, image, rng.uniform(1.5, 3.5, (3, 4)).astype(np.float32))
+    fit = fit_attenuation(stats)
+    # No decay with range: b ends on 0 with no R^2, every cell keeps its grey world.
+    assert (fit.reason == 3).all() and not fit.fitted.any()
+    assert_array_equal(fit.b, 0)
+
+
+def test_shared_fit_on_a_fine_grid_searches_blocks_of_cells(monkeypatch):
+    import seacolour.fit as fit_module
+
+    rng = np.random.default_rng(35)
+    h, w = 66, 72  # 4752 cells on grid 1: b and c are searched on 2 x 2 blocks
+    a_true = vignetted_gain(h, w)
+    b_true = np.array([0.9, 0.5, 0.3])
+    stats = eq7_survey(rng, 30, a_true, b_true, np.full(3, 0.01), 0.1)
+    blocks = fit_attenuation(stats)
+    monkeypatch.setattr(fit_module, "_SEARCH_CELLS", 10**6)
+    cells = fit_attenuation(stats)
+    assert blocks.fitted.all() and cells.fitted.all()
+    # Both near the truth (measured 0.01 / 0.00 / 0.03% off in b on blocks, 0.8 / 1.8 /
+    # 3.2% on single pixels: with 30 samples each, profiling a* out biases b a little).
+    for fit in (blocks, cells):
+        assert np.abs(fit.b[0, 0] / b_true - 1).max() < 0.05
+    assert_allclose(blocks.b, cells.b, rtol=0.05)
+    assert np.median(np.abs(blocks.a_star / cells.a_star - 1)) < 0.01

@@ -183,6 +183,14 @@ def test_bad_pixels_are_refused_before_reading(sim_survey, run, tmp_path, pixels
     assert not (tmp_path / "p.png").exists() and not (tmp_path / "out").exists()
 
 
+def _with_fallback(model):
+    """The model with one cell's green channel not fitted: the paper's mode shares b and c
+    across the image and shrinks thin cells, so the simulated survey has no fallback."""
+    reason = model.fit.reason.copy()
+    reason[reason.shape[0] // 2, reason.shape[1] // 3, 1] = 3
+    return dataclasses.replace(model, fit=dataclasses.replace(model.fit, reason=reason))
+
+
 def _pixel_with(model, fitted):
     """A pixel (u, v) and channel whose fit outcome is (not) 'fitted'."""
     hits = np.argwhere((model.reason == 0) if fitted else (model.reason != 0))
@@ -192,7 +200,7 @@ def _pixel_with(model, fitted):
 
 
 def test_fit_curves_follow_the_model(run):
-    _, model = run
+    model = _with_fallback(run[1])
     lo, hi = model.edges[0], model.edges[-1]
     d = np.linspace(lo, hi, 7)
     u, v, ch = _pixel_with(model, fitted=True)
@@ -233,7 +241,7 @@ def test_fit_curves_of_models_without_a_fit(run):
 
 
 def test_the_curves_drawn_are_the_models(sim_survey, run):
-    _, model = run
+    model = _with_fallback(run[1])
     fitted = _pixel_with(model, fitted=True)
     fallback = _pixel_with(model, fitted=False)
     pixels = [fitted[:2], fallback[:2]]

@@ -182,14 +182,16 @@ def _parse_size(text: str) -> tuple[int, int]:
 def simulate(
     out: Annotated[Path, typer.Argument(help="Survey folder to create.")],
     preset: Annotated[str, typer.Option(
-        help="Simulation preset: default, eq7 (exactly Eq. 7) or biased (red crusts on "
-             "boulder tops).")] = "default",
+        help="Simulation preset: default, eq7 (exactly Eq. 7), biased (red crusts on "
+             "boulder tops) or field (unequal reflector strobes, sunlight, marine snow, "
+             "auto-exposure, imperfect SfM).")] = "default",
     n_images: Annotated[int, typer.Option("--n-images", help="Number of images.")] = 200,
     size: Annotated[str, typer.Option(help="Rendered image size WIDTHxHEIGHT; the FOV is "
                                       "that of a 1360x1024 AUV camera.")] = "340x256",
     seed: Annotated[int, typer.Option(help="Random seed (fully reproducible).")] = 0,
     ranges: Annotated[bool, typer.Option("--ranges/--no-ranges",
-                                         help="Write the true range maps into OUT/ranges.")
+                                         help="Write range maps into OUT/ranges (the true ones "
+                                              "unless the preset's SfM is imperfect).")
                       ] = True,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing OUT.")] = False,
 ) -> None:
@@ -518,6 +520,11 @@ OutputEncoding = Annotated[str, typer.Option(
 Robust = Annotated[bool, typer.Option(
     help="Attenuation fit robust to coloured material at biased ranges (range-stratified, "
          "Huber-weighted; beyond the paper).")]
+RejectOutliers = Annotated[bool, typer.Option(
+    "--reject-outliers/--keep-outliers",
+    help="Robust statistics for the paper's modes: pixels brighter than 3 robust standard "
+         "deviations above their image region's log intensity at their range (marine snow, "
+         "fish, glints) are left out of the moments; one extra read of up to 50 images.")]
 RigOpt = Annotated[Path | None, typer.Option(
     help="Mode multiview: strobe rig JSON (positions and axes in the camera frame); by "
          "default a symmetric pair is fitted.")]
@@ -542,6 +549,10 @@ Format = Annotated[str, typer.Option(
     "--format", help="auto (the input's container: JPEG in, JPEG out; TIFF -> 16-bit TIFF; "
                      "PNG -> 16-bit PNG), png16, tif16 or jpg8.")]
 Overwrite = Annotated[bool, typer.Option(help="Replace existing outputs.")]
+Lighting = Annotated[str, typer.Option(
+    help="Mode multiview: the light in the images: strobes (camera strobes), sun (ambient "
+         "sunlight, no strobes), both, or auto (fit both and drop a term whose share of the "
+         "light is negligible; the reason is recorded in the model).")]
 
 
 @app.command()
@@ -550,7 +561,9 @@ def fit(
     survey: Annotated[Path, typer.Argument(help="Survey folder.")],
     mode: Mode = "auto",
     robust: Robust = False,
+    reject_outliers: RejectOutliers = True,
     rig: RigOpt = None,
+    lighting: Lighting = "auto",
     out: Annotated[Path | None, typer.Option(help="Model file (default: "
                                              "SURVEY/seacolour/model.npz).")] = None,
     target_mean: TargetMean = None,
@@ -577,7 +590,7 @@ def fit(
                           seed=seed, options=image_options(bit_depth, bayer, srgb),
                           scheduler=scheduler, workers=workers, strict=strict, rig=rig,
                           robust=robust, exposure=exposure, overwrite=overwrite,
-                          progress=bar)
+                          progress=bar, reject_outliers=reject_outliers, lighting=lighting)
     log.info("model written to %s (inspect it with `seacolour inspect %s`)", path, path)
 
 
@@ -621,7 +634,9 @@ def run(
     out: Annotated[Path, typer.Option(help="Run folder: model, corrected images, metrics.")],
     mode: Mode = "auto",
     robust: Robust = False,
+    reject_outliers: RejectOutliers = True,
     rig: RigOpt = None,
+    lighting: Lighting = "auto",
     compare: Annotated[bool, typer.Option(help="Also correct with the other modes (into "
                                           "OUT/compare/) and compare all in the metrics.")
                        ] = False,
@@ -658,7 +673,8 @@ def run(
                             report=make_report, command=shlex.join(["seacolour", *sys.argv[1:]]),
                             options=image_options(bit_depth, bayer, srgb),
                             scheduler=scheduler, workers=workers, strict=strict, rig=rig,
-                            robust=robust, overwrite=overwrite, progress=stage)
+                            robust=robust, overwrite=overwrite, progress=stage,
+                            reject_outliers=reject_outliers, lighting=lighting)
     if result.metrics:
         _print_metrics(result.metrics)
     typer.echo(f"corrected images: {result.images}")
@@ -834,8 +850,27 @@ def inspect(
                      + ", ".join(f"{k} {v:.3g}" for k, v in mv["backscatter"].items()))
         strobes = "; ".join("(" + ", ".join(f"{v:+.3f}" for v in st["position"]) + ")"
                             for st in mv["rig"]["strobes"])
-        lines.append(f"  strobes ({'fitted' if mv['rig_fitted'] else 'given'}, camera frame): "
-                     f"{strobes}; beam cos^{mv['rig']['beam_exponent']:g}")
+        lighting = mv.get("lighting", "strobes")
+        lines.append(f"  lighting: {lighting}"
+                     + (f" ({mv['notes']['lighting']})" if (mv.get("notes") or {}).get(
+                         "lighting") else ""))
+        if lighting != "sun":
+            beam = mv.get("beam_profile")
+            shape = (f"beam cos^{mv['rig']['beam_exponent']:g}" if beam is None else
+                     "beam (G) " + ", ".join(f"{a:g} deg {v:.2f}" for a, v in
+                                             zip(beam["degrees"], beam["G"], strict=True)))
+            lines.append(f"  strobes ({'fitted' if mv['rig_fitted'] else 'given'}, camera "
+                         f"frame): {strobes}; {shape}")
+            powers = mv.get("strobe_power")
+            if powers:
+                lines.append("  strobe power (relative to the first) R/G/B: " + "; ".join(
+                    "/".join(f"{p[c]:.2f}" for c in "RGB") for p in powers))
+        if mv.get("ambient"):
+            lines.append("  ambient light (median per image) R/G/B: "
+                         + "/".join(f"{mv['ambient'][c]:.3g}" for c in "RGB"))
+        if mv.get("view_gain_spread"):
+            lines.append(f"  per-image exposure gains fitted: brightest/darkest "
+                         f"{mv['view_gain_spread']:.2f}x")
         lines.append("  residual disagreement across views (log, robust): "
                      + ", ".join(f"{k} {v:.3f}" for k, v in mv["residual"].items())
                      + f"; {mv['points']} points, {mv['observations']} observations")

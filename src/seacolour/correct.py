@@ -12,8 +12,11 @@ statistics with :func:`correction_params` (or load one with
 * ``"attenuation"`` - ``I_y = m(u, v, lambda, d) I_x + n(u, v, lambda, d)`` (Eq. 18-20)
   with ``m = sigma_y / sigma_x(d)``, ``n = mu_y - m mu_x(d)``, ``mu_x(d) = a* exp(-b d) + c``
   (Eq. 21) and ``sigma_x(d) = a* exp(-b d) sigma_R`` (Eq. 22, reflectance in units of its
-  mean, see :mod:`seacolour.fit`). Pixels of unknown range, images without a range map
-  and pixels whose fit fell back use the per-pixel transform (Eq. 15);
+  mean, see :mod:`seacolour.fit`). Unknown ranges are filled from their known neighbours
+  and the pixels at depth discontinuities take the filled range of their surroundings
+  (:mod:`seacolour.rangemap`), so a hole in the mesh leaves no step and a silhouette no
+  halo; images without any known range and pixels whose fit fell back use the per-pixel
+  transform (Eq. 15);
 * ``"multiview"`` - beyond the paper: the reflectance of a physical model calibrated from
   cross-view correspondences (:mod:`seacolour.multiview`), balanced by grey world; pixels
   of unknown range use the per-pixel transform.
@@ -40,6 +43,7 @@ from seacolour.fit import (
     upsample_fit,
 )
 from seacolour.multiview import MultiviewFit, correct_multiview
+from seacolour.rangemap import depth_edges, inpaint_ranges, known_ranges
 from seacolour.stats import SurveyStats, check_ranges, global_moments, pixel_moments
 
 __all__ = ["MODES", "PAPER_MODES", "CorrectionParams", "correct_image", "correction_params"]
@@ -203,18 +207,21 @@ class CorrectionParams:
         modes that remove the lighting, the contrast of what is left, which the survey's
         overall contrast overstates (it holds the lighting's variation too, and mapping to
         it clipped 15% of a simulated survey's pixels to black): the median per-pixel
-        ``std / mean`` (``pixel``), the median reflectance spread ``sigma_R`` of the fitted
-        cells (``attenuation``, Eq. 22: in units of the mean), the reflectances' ``std /
-        mean`` (``multiview``).
+        ``std / mean`` (``pixel``), the median of the reflectance spread ``sigma_R`` (Eq.
+        22: in units of the mean) where fitted and of the per-pixel ``std / mean`` where not
+        (``attenuation``), the reflectances' ``std / mean`` (``multiview``).
         """
         if not self.natural or self.mode in ("none", "greyworld"):
             return self.target_mean, self.target_std
         if self.mode == "pixel":
             ratio = np.median(self.pixel_std / np.maximum(self.pixel_mean, STD_FLOOR))
         elif self.mode == "attenuation":
-            fitted = self.fit.reason == 0
-            ratio = np.median(self.fit.sigma_r[fitted]) if fitted.any() else np.median(
-                self.pixel_std / np.maximum(self.pixel_mean, STD_FLOOR))
+            # What each pixel and channel is corrected with: Eq. 22's sigma_R where fitted,
+            # the per-pixel spread where it falls back (a whole channel may, e.g. one that
+            # does not decay with range), so a fallback channel is not stretched to the
+            # fitted channels' contrast and clipped.
+            ratio = np.median(np.where(self.reason == 0, self.sigma_r,
+                                       self.pixel_std / np.maximum(self.pixel_mean, STD_FLOOR)))
         else:
             mv = self.multiview
             ratio = np.mean(mv.reflectance_std / np.maximum(mv.reflectance_mean, STD_FLOOR))
@@ -385,6 +392,37 @@ def _correct_pixelwise(image, ranges, use_range, a_star, b, c, sigma_r, reason,
                 out[v, u, ch] = _finish(y)
 
 
+def fill_ranges(ranges: np.ndarray) -> np.ndarray | None:
+    """The range map a range-dependent correction uses: no holes, no depth edges.
+
+    Unknown ranges are filled smoothly from their known neighbours, and the pixels near a
+    depth discontinuity (:func:`seacolour.rangemap.depth_edges`) are refilled likewise from
+    their surroundings: a range map from an imperfect mesh puts the near surface's range on
+    pixels of the far one (and vice versa) along a silhouette, which Eq. 18-20 turns into
+    a bright or dark halo, and switching a hole's pixels to another correction (Eq. 15)
+    leaves a step at its border.
+
+    Parameters
+    ----------
+    ranges : numpy.ndarray
+        ``(H, W)`` range map, NaN (or <= 0) where unknown.
+
+    Returns
+    -------
+    numpy.ndarray or None
+        ``(H, W)`` float32 ranges, all known; None if the map has no known range.
+    """
+    known = known_ranges(ranges)
+    if not known.any():
+        return None
+    edges = depth_edges(ranges)
+    if known.all() and not edges.any():
+        return np.ascontiguousarray(ranges, dtype=np.float32)
+    # A map that is all edge (a very rough scene) keeps its ranges rather than none.
+    unknown = edges if (known & ~edges).any() else None
+    return inpaint_ranges(np.asarray(ranges, dtype=np.float32), unknown=unknown)
+
+
 _DUMMY_RANGES = np.full((1, 1), np.nan, dtype=np.float32)
 _DUMMY_MAP = np.zeros((1, 1, 3), dtype=np.float32)
 _DUMMY_REASON = np.ones((1, 1, 3), dtype=np.uint8)
@@ -392,7 +430,8 @@ _DUMMY_REASON = np.ones((1, 1, 3), dtype=np.uint8)
 
 def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: CorrectionParams,
                   target_mean: float | None = None, target_std: float | None = None,
-                  rays: np.ndarray | None = None, gain: float = 1.0) -> np.ndarray:
+                  rays: np.ndarray | None = None, gain: float = 1.0,
+                  stem: str | None = None) -> np.ndarray:
     """Correct one image (Eq. 8, 15 or 18, or the multiview model, by ``params.mode``).
 
     Parameters
@@ -401,8 +440,9 @@ def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: Correcti
         ``(H, W, 3)`` float32 (or float64) linear intensities, the size of ``params``.
     ranges : numpy.ndarray or None
         ``(H, W)`` range map in metres, NaN where unknown; None for an image without one.
-        Only mode ``"attenuation"`` uses it; ranges outside the fit's bin edges are held
-        at the nearest edge.
+        Only the range modes use it. Mode ``"attenuation"`` fills its unknown ranges and
+        depth edges from their neighbours (:func:`fill_ranges`) and holds ranges outside
+        the fit's bin edges at the nearest edge.
     params : CorrectionParams
         The survey's parameters.
     target_mean, target_std : float, optional
@@ -415,6 +455,9 @@ def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: Correcti
     gain : float
         The image's exposure factor (``params.gain(stem)``): the image is divided by it
         first, as the statistics were.
+    stem : str, optional
+        The image's stem: mode ``"multiview"`` takes its own fitted exposure gain and ambient
+        light (:meth:`seacolour.multiview.MultiviewFit.view_terms`).
 
     Returns
     -------
@@ -455,7 +498,8 @@ def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: Correcti
         rays = np.asarray(rays)
         if rays.shape != (h, w, 3):
             raise ValueError(f"rays must have shape {(h, w, 3)}, got {rays.shape}")
-        physical = correct_multiview(image, ranges, rays, params.multiview, mu_y, sigma_y)
+        physical = correct_multiview(image, ranges, rays, params.multiview, mu_y, sigma_y,
+                                     stem=stem)
         _correct_pixelwise(image, _DUMMY_RANGES, False, _DUMMY_MAP, _DUMMY_MAP, _DUMMY_MAP,
                            _DUMMY_MAP, _DUMMY_REASON, params.pixel_mean, params.pixel_std,
                            0.0, 1.0, mu_y, sigma_y, STD_FLOOR, out)
@@ -463,6 +507,9 @@ def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: Correcti
         out[known] = np.clip(physical[known], 0.0, 1.0)
         return out
     use_range = params.mode == "attenuation" and ranges is not None
+    if use_range:
+        ranges = fill_ranges(ranges)
+        use_range = ranges is not None
     if use_range:
         edges = params.fit.edges  # type: ignore[union-attr]
         _correct_pixelwise(image, np.ascontiguousarray(ranges), True, params.a_star, params.b,

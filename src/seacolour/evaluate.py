@@ -692,7 +692,10 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
         corrected-image folder, or the survey's own ``images/``); views without an image there
         are skipped.
     truth_dir : path-like, optional
-        Ground truth holding ``albedo/<stem>.tif`` (float32 RGB) for every evaluated image.
+        Ground truth holding ``albedo/<stem>.tif`` (float32 RGB) for every evaluated image;
+        where it also holds the true poses and range maps (``sfm/`` and ``ranges/``) and
+        mesh (``mesh.ply``), as the simulator writes them, the mesh index is measured with
+        those instead of the survey's own (the tracks' observations are the same).
     n_points : int
         Surface points to sample.
     seed : int
@@ -739,7 +742,8 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
     if survey.sfm is None:
         raise SurveyError(f"{survey.root / 'sfm'}: no COLMAP model (images.txt or images.bin); "
                           "evaluation needs the camera poses")
-    views = read_model(survey.sfm)
+    geometry = _true_geometry(truth_dir)
+    views = read_model(geometry.get("sfm", survey.sfm))
     images_dir = Path(images_dir)
     if not images_dir.is_dir():
         raise SurveyError(f"{images_dir}: images folder does not exist")
@@ -750,7 +754,8 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
     if not views:
         raise SurveyError(f"{images_dir}: no image matches a view of the SfM model in "
                           f"{survey.sfm} (expected <stem>{'|'.join(IMAGE_SUFFIXES)})")
-    ranges_dir = survey.root / "ranges"
+    ranges_dir = geometry.get("ranges", survey.root / "ranges")
+    mesh_path = geometry.get("mesh", survey.mesh)
     range_files = files_by_stem(ranges_dir, RANGE_SUFFIXES)[0] if ranges_dir.is_dir() else {}
     albedo_files: dict[str, Path] = {}
     if truth_dir is not None:
@@ -771,7 +776,7 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
                               f"its camera is {view.camera.width}x{view.camera.height}")
         return ranges
 
-    total_steps = len(views) * (1 if survey.mesh is not None else 2)
+    total_steps = len(views) * (1 if mesh_path is not None else 2)
     done = 0
 
     def step() -> None:
@@ -781,12 +786,12 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
             progress(done, total_steps)
 
     rng = np.random.default_rng(seed)
-    if survey.mesh is not None:
-        vertices, faces = read_mesh(survey.mesh)
+    if mesh_path is not None:
+        vertices, faces = read_mesh(mesh_path)
         try:
             points, _ = sample_surface_points(vertices, faces, n_points, rng)
         except ValueError as exc:  # e.g. a mesh of degenerate triangles only
-            raise SurveyError(f"{survey.mesh}: cannot sample surface points ({exc})") from None
+            raise SurveyError(f"{mesh_path}: cannot sample surface points ({exc})") from None
     else:
         def load_and_step(view: View) -> np.ndarray | None:
             ranges = load_ranges(view)
@@ -855,6 +860,24 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
     if kept_structure:
         result["structure_kept"] = float(np.median(kept_structure))
     return result
+
+
+def _true_geometry(truth_dir: str | os.PathLike | None) -> dict[str, Path]:
+    """The true poses (``sfm/``), range maps (``ranges/``) and mesh (``mesh.ply``) a truth
+    folder holds (the simulator writes them where the survey's own are imperfect): the
+    mesh index is then measured with the true geometry, so that an error of the survey's
+    SfM does not count against (or for) a correction. Poses and range maps go together:
+    ranges cast from other poses would put the points in the wrong pixels."""
+    if truth_dir is None:
+        return {}
+    truth = Path(truth_dir)
+    out: dict[str, Path] = {}
+    has_model = any((truth / "sfm" / f"images.{ext}").is_file() for ext in ("txt", "bin"))
+    if has_model and (truth / "ranges").is_dir():
+        out["sfm"], out["ranges"] = truth / "sfm", truth / "ranges"
+    if (truth / "mesh.ply").is_file():
+        out["mesh"] = truth / "mesh.ply"
+    return out
 
 
 def _tracks_or_none(folder: Path, seed: int):

@@ -18,7 +18,7 @@ so normalising keeps the survey's overall brightness (the global scale is grey w
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -27,6 +27,9 @@ __all__ = ["ExposureFit", "exposure_from_values", "fit_exposure"]
 _DARK = 2.0 / 255.0  # below: log luminance is mostly noise and quantisation
 _BRIGHT = 0.98  # above, in any channel: clipped, the ratio is wrong
 STROBE_POWER = 1.75
+#: Below this share of the tracks' fall-off with range, the frames' own brightness is taken
+#: to be held by the camera (auto-exposure; :attr:`ExposureFit.held_by_camera`).
+AUTO_EXPOSURE_SHARE = 0.5
 """Fall-off with range, as the power ``p`` of an equivalent ``d**-p``, below which the lighting
 does not look like camera-mounted strobes: those fall off about as the inverse square or
 faster (``p >= 2``, more with the attenuation on the light's path; 3.3 measured on the
@@ -65,6 +68,13 @@ class ExposureFit:
         best exposure-only normalisation (modes that do not model the lighting use them);
         they also take the part of the lighting that follows a frame's altitude, which the
         range modes need to see. Empty otherwise.
+    frame_power : float
+        How the frames' own mean brightness falls with their mean range, as the power ``p``
+        of ``d**-p`` over the images (None without range terms or range variation between
+        frames). At a fixed exposure it is about ``range_power``; a camera that exposes each
+        frame by its own brightness (auto-exposure) holds it near 0, and then, in a survey
+        seen from one direction, a frame's gain and the water's attenuation cannot be told
+        apart from the images (see :func:`fit_exposure`).
     """
 
     gains: dict[str, float] = field(default_factory=dict)
@@ -76,12 +86,23 @@ class ExposureFit:
     range_constrained: bool = False
     range_power: float = 0.0
     free_gains: dict[str, float] = field(default_factory=dict)
+    frame_power: float | None = None
 
     def gain(self, stem: str, free: bool = False) -> float:
         """The factor of image ``stem`` (1 when unknown); ``free``: from ``free_gains``
         where there are any."""
         gains = self.free_gains if free and self.free_gains else self.gains
         return float(gains.get(stem, 1.0))
+
+    @property
+    def held_by_camera(self) -> bool:
+        """The camera held each frame's brightness (unrecorded auto-exposure): with strobe
+        lighting (``range_power >= STROBE_POWER``) the frames' mean brightness falls with
+        their range by less than ``AUTO_EXPOSURE_SHARE`` of the fall-off the tracks show;
+        at a fixed exposure both are the same fall-off."""
+        return (self.range_constrained and self.frame_power is not None
+                and self.range_power >= STROBE_POWER
+                and self.frame_power < AUTO_EXPOSURE_SHARE * self.range_power)
 
     @property
     def spread(self) -> float:
@@ -96,7 +117,8 @@ class ExposureFit:
                 "observations": self.observations, "residual": self.residual,
                 "unconstrained": list(self.unconstrained),
                 "range_effect": self.range_effect, "range_constrained": self.range_constrained,
-                "range_power": self.range_power, "free_gains": dict(self.free_gains)}
+                "range_power": self.range_power, "free_gains": dict(self.free_gains),
+                "frame_power": self.frame_power}
 
     @classmethod
     def from_dict(cls, data: dict) -> ExposureFit:
@@ -108,7 +130,8 @@ class ExposureFit:
                    float(data.get("residual", 0.0)),
                    tuple(str(s) for s in data.get("unconstrained", ())),
                    float(data.get("range_effect", 1.0)), bool(data.get("range_constrained")),
-                   float(data.get("range_power", 0.0)), free)
+                   float(data.get("range_power", 0.0)), free,
+                   None if data.get("frame_power") is None else float(data["frame_power"]))
 
 
 def _normalised(stems, values) -> dict[str, float]:
@@ -269,6 +292,8 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
         return gains
 
     free = gains_of(solution)
+    frame_power = _frame_power(target, shared[:, range_terms[0]] if range_terms else None,
+                               i_col, n_i)
     constrained = bool(range_terms)
     if constrained:
         solution, residual = _solve(target, p_col, i_col, n_p, n_i, shared, range_terms,
@@ -277,9 +302,35 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
     # Free gains only where the lighting does not follow range (no strobes): with strobes
     # they take the altitude's lighting for exposure (on the simulator they made the
     # exposure-only result less consistent than the raw images).
-    return ExposureFit(gains_of(solution), "correspondences", len(target), scale, loose,
-                       float(np.exp(effect)), constrained, float(power),
-                       free if constrained and power < STROBE_POWER else {})
+    fit = ExposureFit(gains_of(solution), "correspondences", len(target), scale, loose,
+                      float(np.exp(effect)), constrained, float(power),
+                      free if constrained and power < STROBE_POWER else {}, frame_power)
+    if fit.held_by_camera:
+        # The camera held each frame's level, so the frames' brightness change with
+        # altitude is exposure, not lighting: the free gains are the exposure (on the
+        # simulator's field preset, median error 3% against 30% for the constrained ones).
+        return replace(fit, gains=free, free_gains=free)
+    return fit
+
+
+#: Least spread (std of the frames' mean log range) for a fall-off between frames.
+_FRAME_RANGE_SPREAD = 0.05
+
+
+def _frame_power(log_y: np.ndarray, log_d: np.ndarray | None, i_col: np.ndarray, n_i: int
+                 ) -> float | None:
+    """The power ``p`` of ``d**-p`` with which the frames' mean log luminance falls with
+    their mean log range (a regression over the images); None when the frames' ranges hardly
+    differ."""
+    if log_d is None or n_i < 3:
+        return None
+    count = np.bincount(i_col, minlength=n_i)
+    frame_y = np.bincount(i_col, log_y, minlength=n_i) / count
+    frame_d = np.bincount(i_col, log_d, minlength=n_i) / count
+    frame_d = frame_d - frame_d.mean()
+    if frame_d.std() < _FRAME_RANGE_SPREAD:
+        return None
+    return float(-(frame_d @ (frame_y - frame_y.mean())) / (frame_d @ frame_d))
 
 
 def _range_effect(shared: np.ndarray, coefficients: np.ndarray, terms: tuple[int, ...]

@@ -2,9 +2,10 @@
 
 * :func:`grey_world` - one gain and offset per channel for the whole survey (Eq. 13-14).
 * :func:`pixel_grey_world` - one gain and offset per pixel location and channel (Eq. 16-17).
-* :func:`fit_attenuation` - per pixel location (or grid cell) and channel, the attenuation
-  model of Eq. 21, ``mu_x(d) = a* exp(-b d) + c``, and the reflectance spread of Eq. 22,
-  vectorised over all cells at once in numba.
+* :func:`fit_attenuation` - the attenuation model of Eq. 21, ``mu_x(d) = a* exp(-b d) +
+  c``, and the reflectance spread of Eq. 22: b and c per channel for the whole image as in
+  Eq. 7, a* and sigma_R per pixel location (or grid cell), poorly sampled cells shrunk
+  toward their neighbours; or all per cell (``share="cell"``).
 * :func:`upsample_fit` - parameter maps fitted on a coarse grid back to full resolution, by
   blending the cells' curves; :func:`upsample_params` is the bilinear interpolation under
   it.
@@ -153,7 +154,9 @@ def pixel_grey_world(stats: SurveyStats, target_mean: float = 0.5, target_std: f
 class AttenuationFit:
     """Attenuation-model parameters per grid cell and channel (Eq. 21-22).
 
-    Cells whose ``reason`` is not 0 (see :data:`REASONS`) are not fitted; their parameters
+    With b and c shared across the image (``options["share"] == "image"``, the default of
+    :func:`fit_attenuation`), ``b`` and ``c`` hold the same value in every cell. Cells
+    whose ``reason`` is not 0 (see :data:`REASONS`) are not fitted; their parameters
     hold the cell's grey-world curve (``b = 0``, ``c = 0``, ``a*`` the cell mean, ``a*
     sigma_R`` the cell standard deviation) so that every entry is finite, but the correction
     uses the per-pixel grey world there.
@@ -590,14 +593,338 @@ def _cell_moments(stats: SurveyStats) -> tuple[np.ndarray, np.ndarray]:
     return mean, std
 
 
-def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0, 5.0),
+# --------------------------------------------------------------------------------------
+# The shared fit: b(lambda), c(lambda) for the whole image, a* per cell (Eq. 7)
+# --------------------------------------------------------------------------------------
+
+#: How :func:`fit_attenuation` shares the parameters of Eq. 21 between grid cells.
+SHARES = ("image", "cell")
+
+#: Default upper bound on b as a multiple of 1 / (mean range): exp(-b d) at the mean range
+#: then stays above e^-12.5 (5/m at 2.5 m). A ratio, so that ranges in any unit (SfM model
+#: units) give the same fit.
+B_RANGE_MAX = 12.5
+#: Default least spread of range, as a share of the mean range, that makes b measurable.
+MIN_SPREAD_SHARE = 0.1
+#: Reach (Gaussian sigma, in cells) of the pooled local curve that poorly constrained
+#: cells are shrunk toward.
+_POOL_SIGMA = 1.0
+_SHARED_ITERATIONS = 3
+#: Most cells the shared b, c are searched on (finer grids are pooled into blocks).
+_SEARCH_CELLS = 4096
+
+
+def _mean_range(moments: np.ndarray, edges: np.ndarray) -> float:
+    """Count-weighted mean range of all binned samples (the bins' middle without any)."""
+    count = float(moments[..., 0].sum())
+    if count > 0:
+        mean = float(moments[..., 1].sum()) / count
+        if math.isfinite(mean) and mean > 0:
+            return mean
+    return float(0.5 * (edges[0] + edges[-1]))
+
+
+def _pooled(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Weighted local mean of a ``(Hc, Wc)`` map: the pooled value around each cell.
+
+    A normalised Gaussian convolution (sigma :data:`_POOL_SIGMA` cells); cells with no
+    weighted neighbour within reach take the smooth fill of the rest
+    (:func:`seacolour.rangemap.inpaint_ranges`), or the overall weighted mean.
+    """
+    import cv2
+
+    from seacolour.rangemap import inpaint_ranges
+
+    w = np.where(np.isfinite(values), weights, 0.0).astype(np.float64)
+    total = w.sum()
+    if not total > 0:
+        return np.zeros_like(values, dtype=np.float64)
+    v = np.where(w > 0, values, 0.0).astype(np.float64)
+    blur = {"ksize": (0, 0), "sigmaX": _POOL_SIGMA, "borderType": cv2.BORDER_REFLECT}
+    num = cv2.GaussianBlur(v * w, **blur)
+    den = cv2.GaussianBlur(w, **blur)
+    reach = den > 1e-9 * total / w.size
+    pooled = np.where(reach, num / np.where(reach, den, 1.0), np.nan)
+    if not reach.all():
+        # inpaint_ranges fills non-positive values too: shift to keep them.
+        shift = 1.0 - min(float(np.nanmin(pooled)), 0.0)
+        pooled = inpaint_ranges(pooled + shift) - shift
+        if not np.isfinite(pooled).all():
+            pooled = np.full(values.shape, float((v * w).sum() / total))
+    return pooled
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _shared_profile(b, cell, d, v, y, w, c_lo, c_hi, a):
+    """For fixed b: least-squares shared c and per-cell a* >= 0 (into ``a``): (rss, c).
+
+    With ``a_i = (sxy_i - c sx_i) / sxx_i`` the residual is quadratic in c, minimised by
+    ``c = sum_i (sy_i - sx_i sxy_i / sxx_i) / sum_i (sw_i - sx_i^2 / sxx_i)``, clipped to
+    its bounds; ``den = 0`` (exp(-b d) constant in every cell, b = 0) leaves c and a* one
+    thing, and c takes its lower bound.
+    """
+    n_cells = a.shape[0]
+    sw = np.zeros(n_cells)
+    sy = np.zeros(n_cells)
+    sx = np.zeros(n_cells)
+    sxy = np.zeros(n_cells)
+    sxx = np.zeros(n_cells)
+    m = cell.shape[0]
+    x = np.empty(m)
+    for r in range(m):
+        xr = math.exp(-b * d[r]) * (1.0 + 0.5 * b * b * v[r])
+        x[r] = xr
+        i = cell[r]
+        wr = w[r]
+        sw[i] += wr
+        sy[i] += wr * y[r]
+        sx[i] += wr * xr
+        sxy[i] += wr * xr * y[r]
+        sxx[i] += wr * xr * xr
+    num = 0.0
+    den = 0.0
+    total = 0.0
+    for i in range(n_cells):
+        total += sw[i]
+        if sxx[i] > 0.0:
+            num += sy[i] - sx[i] * sxy[i] / sxx[i]
+            den += sw[i] - sx[i] * sx[i] / sxx[i]
+    c = num / den if den > 1e-12 * max(total, 1e-300) else c_lo
+    c = min(max(c, c_lo), c_hi)
+    for i in range(n_cells):
+        a[i] = max((sxy[i] - c * sx[i]) / sxx[i], 0.0) if sxx[i] > 0.0 else 0.0
+    rss = 0.0
+    for r in range(m):
+        res = y[r] - a[cell[r]] * x[r] - c
+        rss += w[r] * res * res
+    return rss, c
+
+
+def _relative(res: np.ndarray, curve: np.ndarray) -> np.ndarray:
+    """``|res| / curve``, infinite where the curve is 0 (a cell without signal)."""
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        return np.where(curve > 0, np.abs(res) / np.where(curve > 0, curve, 1.0), np.inf)
+
+
+def _huber(z: np.ndarray, scale: float) -> np.ndarray:
+    """Huber weights of residuals ``z`` (>= 0, possibly infinite) at a robust ``scale``."""
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        weight = np.where(z > _HUBER * scale, _HUBER * scale / z, 1.0)
+    return np.where(np.isfinite(weight), weight, 0.0)
+
+
+def _shared_channel(cell, d, v, y, w0, n_cells, b_lo, b_hi, c_lo, c_hi, n_search):
+    """Eq. 21 with b, c shared by all cells and a* per cell, for one channel.
+
+    The occupied (cell, bin) records come flat: ``cell`` index, mean range ``d``, range
+    variance ``v``, mean intensity ``y`` and base weight ``w0`` (the count). Variable
+    projection: for fixed b, the least-squares ``c`` and per-cell ``a*`` are in closed form
+    (below); the residual is minimised over b on a grid of ``n_search`` points, then by
+    bounded Brent in the bracket around the best, iteratively reweighted with a Huber loss
+    on the records' residuals relative to the curve (outlying bins: fish, glints, a patch
+    of bright sediment in a few frames).
+
+    Returns ``(b, c, a, x, w)``: per-cell ``a`` (before any shrinkage), and per record the
+    basis ``x`` at b and the final weight ``w``.
+    """
+    from scipy.optimize import minimize_scalar
+
+    a_buf = np.empty(n_cells)
+
+    def solve(b, w):
+        rss, c = _shared_profile(b, cell, d, v, y, w, c_lo, c_hi, a_buf)
+        return rss, c
+
+    def state(b, w):
+        _, c = solve(b, w)
+        x = np.exp(-b * d) * (1.0 + 0.5 * b * b * v)
+        a = a_buf.copy()
+        return c, a, x, y - a[cell] * x - c
+
+    w = w0
+    lo, hi, points = b_lo, b_hi, n_search
+    for it in range(_SHARED_ITERATIONS + 1):
+        grid = np.linspace(lo, hi, points)
+        f = [solve(bj, w)[0] for bj in grid]
+        j = int(np.argmin(f))
+        left, right = grid[max(j - 1, 0)], grid[min(j + 1, points - 1)]
+        best = minimize_scalar(lambda bb, w=w: solve(bb, w)[0], bounds=(left, right),
+                               method="bounded", options={"xatol": 1e-6 * (b_hi - b_lo)})
+        b = float(best.x) if best.fun <= f[j] else float(grid[j])
+        c, a, x, res = state(b, w)
+        if it == _SHARED_ITERATIONS:
+            break
+        # Huber weights on the relative residual: a bin mean's error is mostly the texture
+        # of the few scene patches it saw, a share of the curve whatever the count (the
+        # pixels of a cell and the frames that overlap see the same patches, so the count
+        # overstates the independent samples); the scale is their robust spread.
+        z = _relative(res, a[cell] * x)
+        scale = 1.4826 * float(np.median(z)) if z.size else 0.0
+        if not scale > 0:
+            break
+        w = w0 * _huber(z, scale)
+        # Reweighting moves b a little: search near the last b only.
+        step = (b_hi - b_lo) / (n_search - 1)
+        lo, hi, points = max(b_lo, b - 4 * step), min(b_hi, b + 4 * step), 9
+    return b, c, a, x, w
+
+
+def _records(moments: np.ndarray, robust: bool) -> tuple[np.ndarray, ...]:
+    """Occupied (cell, bin) records: cell index, count, mean range, range variance, the
+    raw moments and the base weight (the count, range-stratified with ``robust``)."""
+    counts = moments[..., 0]
+    cell, k = np.nonzero(counts > 0)
+    rec = moments[cell, k]
+    n = rec[:, 0]
+    d = rec[:, 1] / n
+    v = np.maximum(rec[:, 2] / n - d * d, 0.0)
+    w0 = n.copy()
+    if robust:
+        # Range-stratified: each bin's weight capped at its cell's median bin count.
+        cap = np.nan_to_num(_row_median(np.where(counts > 0, counts, np.nan)))[:, 0]
+        w0 = np.minimum(n, cap[cell])
+    return cell, n, d, v, rec, w0
+
+
+def _fit_shared(moments: np.ndarray, cell_shape: tuple[int, int], b_lo: float, b_hi: float,
+                c_lo: float, c_hi: float, n_search: int, min_count: float, min_bins: int,
+                min_spread: float, min_r2: float, robust: bool
+                ) -> tuple[np.ndarray, ...]:
+    """``fit_attenuation(share="image")``: shared b, c per channel; shrunk per-cell a*."""
+    n_cells, nb, _ = moments.shape
+    hc, wc = cell_shape
+    out = [np.zeros((n_cells, 3)) for _ in range(5)] + [np.zeros((n_cells, 3), np.uint8)]
+    out_a, out_b, out_c, out_sr, out_r2, out_reason = out
+    counts = moments[..., 0]
+    cell, n, d, v, rec, w0 = _records(moments, robust)
+    # Survey-wide identifiability of b: enough samples, occupied bins and spread of range.
+    pooled_n = counts.sum(axis=0)
+    used = pooled_n > 0
+    pooled_d = moments[..., 1].sum(axis=0)[used] / pooled_n[used]
+    if n.sum() < min_count:
+        out_reason[:] = FEW_SAMPLES
+        return tuple(out)
+    if used.sum() < min_bins or pooled_d.max() - pooled_d.min() < min_spread:
+        out_reason[:] = NARROW_RANGE
+        return tuple(out)
+    # Two numbers per channel need no more than a few thousand cells: on a finer grid, b
+    # and c are searched on blocks of cells (their moments summed, exactly the statistics
+    # of the larger cell), and only a* is solved per cell.
+    block = max(1, math.ceil(math.sqrt(n_cells / _SEARCH_CELLS)))
+    if block > 1:
+        hb, wb = -(-hc // block), -(-wc // block)
+        padded = np.zeros((hb * block, wb * block, nb, 9))
+        padded[:hc, :wc] = moments.reshape(hc, wc, nb, 9)
+        coarse = padded.reshape(hb, block, wb, block, nb, 9).sum(axis=(1, 3))
+        search = _records(coarse.reshape(hb * wb, nb, 9), robust) + (hb * wb,)
+    else:
+        search = (cell, n, d, v, rec, w0, n_cells)
+
+    def per_cell(values):
+        return np.bincount(cell, weights=values, minlength=n_cells)
+
+    a = np.empty(n_cells)
+    for ch in range(3):
+        y = rec[:, 3 + ch] / n
+        s2 = np.maximum(rec[:, 6 + ch] / n - y * y, 0.0)
+        s_cell, s_n, s_d, s_v, s_rec, s_w0, s_cells = search
+        b, c, a_s, x, w = _shared_channel(s_cell, s_d, s_v, s_rec[:, 3 + ch] / s_n, s_w0,
+                                          s_cells, b_lo, b_hi, c_lo, c_hi, n_search)
+        if block > 1:
+            # a* per cell at the shared b, c, with one Huber step on this grid's records.
+            x = np.exp(-b * d) * (1.0 + 0.5 * b * b * v)
+            _shared_profile(b, cell, d, v, y, w0, c, c, a)
+            z = _relative(y - a[cell] * x - c, a[cell] * x)
+            scale = 1.4826 * float(np.median(z))
+            w = w0 * _huber(z, scale) if scale > 0 else w0
+            _shared_profile(b, cell, d, v, y, w, c, c, a)
+        else:
+            a = a_s
+        if not (math.isfinite(b) and math.isfinite(c) and np.isfinite(a).all()):
+            out_reason[:, ch] = DEGENERATE
+            continue
+        sw = per_cell(w)
+        has = sw > 0
+        sw_safe = np.where(has, sw, 1.0)
+        ybar = per_cell(w * y) / sw_safe
+        cyy = per_cell(w * (y - ybar[cell]) ** 2)
+        res = y - a[cell] * x - c
+        rss = per_cell(w * res * res)
+        # Only b on a bound makes the shared curve suspect (no decay at all, or a cap that
+        # cuts it short); c on its bound is a physical value (no backscatter, c_lo = 0).
+        # R^2 is against each cell's own constant: what the range explains.
+        total_r2 = 1.0 - rss.sum() / cyy.sum() if cyy.sum() > 0 else 0.0
+        tol = 1e-3 * (b_hi - b_lo)
+        if (b <= b_lo + tol or b >= b_hi - tol) and total_r2 < min_r2:
+            out_reason[:, ch] = BOUND
+            continue
+        # Shrink each cell's a* toward the pooled a* of its neighbourhood in proportion to
+        # how well its own samples pin it: with precision sxx = sum w x^2 against a prior
+        # worth min_count typical samples, a well-sampled cell keeps its own value and a
+        # cell without samples takes the pooled one (no hard fallback, no seam).
+        sxx = per_cell(w * x * x)
+        typical = float(np.median(sxx[has] / sw[has])) if has.any() else 1.0
+        prior = min_count * typical
+        pool_a = _pooled(a.reshape(hc, wc), sxx.reshape(hc, wc)).ravel()
+        a_s = (sxx * a + prior * pool_a) / (sxx + prior)
+        # Eq. 22 per cell with the shrunk a*, then its sigma_R^2 shrunk likewise by count.
+        g = a_s[cell] * x
+        res = y - g - c
+        bv = b * b * v
+        with np.errstate(divide="ignore", invalid="ignore"):
+            term = np.where(g > 0, ((s2 + res * res) / np.where(g > 0, g * g, 1.0) - bv)
+                            / (1.0 + bv), 0.0)
+        sr2 = np.where(has, per_cell(w * term) / sw_safe, np.nan)
+        pool_sr2 = _pooled(sr2.reshape(hc, wc), sw.reshape(hc, wc)).ravel()
+        sr2 = np.where(has, (sw * sr2 + min_count * pool_sr2) / (sw + min_count), pool_sr2)
+        sr = np.sqrt(np.maximum(sr2, 0.0))
+        rss_s = per_cell(w * res * res)
+        out_a[:, ch] = a_s
+        out_b[:, ch] = b
+        out_c[:, ch] = c
+        out_sr[:, ch] = sr
+        out_r2[:, ch] = np.where(cyy > 0, np.clip(1.0 - rss_s / np.where(cyy > 0, cyy, 1.0),
+                                                  0.0, 1.0), 0.0)
+        bad = ~(np.isfinite(a_s) & np.isfinite(sr) & (a_s > _A_MIN) & (a_s < _A_MAX)
+                & (sr >= _SR_MIN) & (sr <= _SR_MAX))
+        out_reason[:, ch] = np.where(bad, DEGENERATE, FITTED)
+    return tuple(out)
+
+
+def fit_attenuation(stats: SurveyStats, *, share: str = "image",
+                    b_bounds: tuple[float, float] | None = None,
                     c_bounds: tuple[float, float] = (0.0, 1.0), min_count: int = 30,
-                    min_bins: int = 4, min_spread: float = 0.25, min_r2: float = 0.5,
+                    min_bins: int = 4, min_spread: float | None = None, min_r2: float = 0.5,
                     search_points: int = 16, robust: bool = False,
                     mapper: Mapper | None = None, row_chunk: int = 16) -> AttenuationFit:
-    r"""Fit the attenuation model of Eq. 21-22 per grid cell and channel.
+    r"""Fit the attenuation model of Eq. 21-22: per channel, b and c shared, a* per cell.
 
-    For each cell and channel, the model :math:`\mu_x(d) = a^* e^{-b d} + c` (Eq. 21) is
+    Eq. 7, the image formation behind Eq. 21, has one attenuation ``b(lambda)`` and one
+    offset ``c(lambda)`` for the whole image; only the lighting ``a(u, v, lambda)`` varies
+    across it. ``share="image"`` (the default) fits it so: b and c per channel from every
+    cell at once, a* per cell (``share="cell"``: all three per cell, below).
+
+    Shared fit: :math:`\min_{b, c, a^*_i} \sum_i \sum_k n_{ik} (\bar I_{ik} - a^*_i x_{ik}(b)
+    - c)^2`. For fixed b the per-cell a* (>= 0) and the shared c (in ``c_bounds``) are in
+    closed form (the residual is quadratic in c once each a* is profiled out); b is searched
+    on ``2 * search_points`` values spanning ``b_bounds``, then by bounded Brent, with a
+    Huber loss on the bins' residuals relative to the curve (iteratively
+    reweighted: a few per cent of outlying bins - marine snow, fish, glints the statistics
+    kept - move b little; see the tests for the figures). On grids of more than 4096 cells,
+    b and c are searched on blocks of cells (their summed moments), then a* solved per cell.
+    A cell's a* is then shrunk toward the pooled a* of its neighbourhood (a Gaussian of one
+    cell, normalised by each cell's precision :math:`\sum_k n_k x_k^2`) with a prior worth
+    ``min_count`` samples, and its :math:`\sigma_R^2` likewise by count: a well-sampled
+    cell keeps its own values, a cell with few or no range samples takes its neighbours'
+    (no hard fallback, no seam). Only the whole image can fall back, per channel: too few
+    samples or too narrow a spread of range in the survey, b on a bound with ``R^2 <
+    min_r2`` (R^2 against each cell's own constant: what range explains; ``bound``), or
+    nothing finite (``degenerate``); ``c`` on its bound is kept (``c = 0``: no
+    backscatter). Measured on the simulator's 200-image presets (340 x 256), against per
+    cell: inconsistency 0.036 -> 0.007 (``eq7``; the Eq. 7 oracle scores 0.0017), 0.067 ->
+    0.056 (``default``), 0.099 -> 0.070 (``biased``; ``benchmarks/bench_attenuation.py``).
+
+    Per cell (``share="cell"``), the model :math:`\mu_x(d) = a^* e^{-b d} + c` (Eq. 21) is
     fitted by count-weighted least squares to the bin means :math:`\bar I_k` at the bins'
     mean ranges :math:`\bar d_k`: :math:`\min \sum_k n_k (\bar I_k - a^* x_k(b) - c)^2`,
     which is the least-squares fit to the raw scatter data of the paper up to the variation
@@ -629,7 +956,8 @@ def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0,
     the two differ by the squared bias of the fit. The correction of Eq. 18-20 then uses
     :math:`\sigma_x(d) = a^* e^{-b d} \sigma_R`.
 
-    Fallbacks (per cell and channel, ``reason`` codes of :data:`REASONS`): fewer than
+    Per-cell fallbacks (``share="cell"``; per channel, ``reason`` codes of
+    :data:`REASONS`): fewer than
     ``min_count`` range samples (``few_samples``); fewer than ``min_bins`` occupied bins or
     mean ranges of the extreme bins closer than ``min_spread`` metres (``narrow_range``);
     b or c on a bound of ``b_bounds`` or ``c_bounds`` with ``R^2 < min_r2`` (``bound``:
@@ -642,10 +970,14 @@ def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0,
     ----------
     stats : SurveyStats
         Accumulated statistics with range bins.
+    share : {"image", "cell"}, optional
+        Which parameters the cells share: b and c (``"image"``, Eq. 7), or none
+        (``"cell"``, each cell its own curve, with hard fallbacks to Eq. 15).
     b_bounds : (float, float), optional
-        ``0 <= b_min < b_max``: the attenuation coefficients searched, 1/metre. The default
-        cap of 5/m is well above the effective attenuation (water plus the spreading of
-        the vehicle's lights) of surveys at 1-5 m.
+        ``0 <= b_min < b_max``: the attenuation coefficients searched, in 1 / (the ranges'
+        unit). Default ``(0, B_RANGE_MAX / mean range)``, scale-free (5/m for a survey at a
+        mean range of 2.5 m), well above the effective attenuation (water plus the
+        spreading of the vehicle's lights) of surveys at 1-5 m.
     c_bounds : (float, float), optional
         Plausible offsets ``c`` in intensity units (images in [0, 1]); a constraint. The
         default keeps ``c >= 0``: in Eq. 7 ``c`` is the light that does not depend on the
@@ -663,7 +995,9 @@ def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0,
         Least occupied range bins per cell (the model has 3 parameters; 4 leave one degree
         of freedom to judge the fit by).
     min_spread : float, optional
-        Least spread of range (metres) between the extreme occupied bins.
+        Least spread of range between the extreme occupied bins (of a cell with ``share=
+        "cell"``, of the pooled survey with ``"image"``), in the ranges' unit. Default
+        ``MIN_SPREAD_SHARE`` (0.1) times the mean range, scale-free.
     min_r2 : float, optional
         Least R^2 of a fit whose b or c ends on a bound.
     search_points : int, optional
@@ -672,14 +1006,16 @@ def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0,
         Beyond the paper, for scenes that are not grey at every range (coloured material
         concentrated at a biased range): range-stratified reweighting (each range bin's
         weight capped at the cell's median bin count, so the ranges seen most often do not
-        dominate) and a Huber loss on the bin means (bins far off the cell's curve, e.g.
-        crusts at some ranges, are downweighted), by iteratively reweighted fits. Colour
+        dominate) and, per cell, a Huber loss on the bin means (bins far off the cell's
+        curve, e.g. crusts at some ranges, are downweighted), by iteratively reweighted
+        fits (the shared fit always has the Huber loss). Colour
         spread over a contiguous band of ranges still reads as attenuation: no per-pixel
         fit can tell them apart (mode ``multiview`` can).
     mapper : callable, optional
         ``mapper(func, jobs)`` returning ``[func(job) for job in jobs]`` in order, e.g. a
-        :meth:`seacolour.scheduler.Scheduler.map`: the cells are then fitted in bands of
-        ``row_chunk`` cell rows, one job each. By default one parallel kernel fits them all
+        :meth:`seacolour.scheduler.Scheduler.map`: with ``share="cell"`` the cells are then
+        fitted in bands of ``row_chunk`` cell rows, one job each (the shared fit is one
+        small serial problem and runs here). By default one parallel kernel fits them all
         here. Each cell's result is the same either way.
     row_chunk : int, optional
         Cell rows per job with a ``mapper``.
@@ -691,6 +1027,18 @@ def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0,
     """
     if not isinstance(stats, SurveyStats):
         raise ValueError(f"stats must be a SurveyStats, got {type(stats).__name__}")
+    if share not in SHARES:
+        raise ValueError(f"share must be one of {', '.join(SHARES)}, got {share!r}")
+    hc, wc = stats.cell_shape
+    n_cells = hc * wc
+    nb = stats.bins
+    shape = (n_cells, 3)
+    moments = stats.bin_moments.reshape(n_cells, nb, 9)
+    # The defaults are ratios to the survey's mean range, so that ranges in any unit (SfM
+    # model units) give the same fit, b scaled by the inverse of the unit.
+    mean_range = _mean_range(moments, stats.edges)
+    if b_bounds is None:
+        b_bounds = (0.0, B_RANGE_MAX / mean_range)
     b_lo, b_hi = _check_bounds("b_bounds", b_bounds)
     if b_lo < 0:
         raise ValueError(f"b_bounds must be >= 0, got {b_bounds!r}")
@@ -703,16 +1051,15 @@ def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0,
         raise ValueError(f"search_points must be >= 3, got {search_points!r}")
     if min_bins < 3:
         raise ValueError(f"min_bins must be >= 3 (the model has 3 parameters), got {min_bins!r}")
+    if min_spread is None:
+        min_spread = MIN_SPREAD_SHARE * mean_range
     for name, value in (("min_spread", min_spread), ("min_r2", min_r2)):
-        if not (isinstance(value, (int, float, np.floating)) and math.isfinite(value)):
+        if isinstance(value, bool) or not (isinstance(value, (int, float, np.integer,
+                                                              np.floating))
+                                           and math.isfinite(value)):
             raise ValueError(f"{name} must be a finite number, got {value!r}")
     if min_spread < 0:
         raise ValueError(f"min_spread must be >= 0, got {min_spread!r}")
-
-    hc, wc = stats.cell_shape
-    n_cells = hc * wc
-    nb = stats.bins
-    shape = (n_cells, 3)
     if isinstance(row_chunk, bool) or not isinstance(row_chunk, (int, np.integer)) \
             or row_chunk < 1:
         raise ValueError(f"row_chunk must be a positive integer, got {row_chunk!r}")
@@ -733,7 +1080,13 @@ def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0,
                 whole[band] = piece
         return out
 
-    if robust:
+    if share == "image":
+        # Searched on a finer grid than per cell: one search for the whole image is cheap,
+        # and the residual, summed over many cells, has no noise-made local minima.
+        out_a, out_b, out_c, out_sr, out_r2, out_reason = _fit_shared(
+            moments, (hc, wc), b_lo, b_hi, c_lo, c_hi, 2 * int(search_points),
+            float(min_count), int(min_bins), float(min_spread), float(min_r2), bool(robust))
+    elif robust:
         out_a, out_b, out_c, out_sr, out_r2, out_reason = _robust_fit(moments, run)
     else:
         out_a, out_b, out_c, out_sr, out_r2, out_reason = run(moments)
@@ -751,7 +1104,8 @@ def fit_attenuation(stats: SurveyStats, *, b_bounds: tuple[float, float] = (0.0,
     sigma_r = np.where(fallback, fb_sr, out_sr.reshape(hc, wc, 3))
     r2 = np.where(fallback, 0.0, out_r2.reshape(hc, wc, 3))
     diagnostics = {name: int((reason == code).sum()) for code, name in REASONS.items()}
-    options = {"b_bounds": [b_lo, b_hi], "c_bounds": [c_lo, c_hi], "min_count": int(min_count),
+    options = {"share": share, "b_bounds": [b_lo, b_hi], "c_bounds": [c_lo, c_hi],
+               "min_count": int(min_count),
                "min_bins": int(min_bins), "min_spread": float(min_spread),
                "min_r2": float(min_r2), "search_points": int(search_points),
                "robust": bool(robust)}

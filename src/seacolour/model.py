@@ -15,7 +15,9 @@ A model file is a NumPy ``.npz`` archive, read with ``allow_pickle=False``. Its 
 The other entries are the arrays: ``global_mean``, ``global_std`` ``(3,)``; ``pixel_mean``,
 ``pixel_std`` ``(H, W, 3)``; with a fit, at grid resolution ``(Hc, Wc, 3)``: ``a_star``,
 ``b``, ``c``, ``sigma_r``, ``r2``, ``reason`` and ``(Hc, Wc)`` ``fit_samples``; with a
-multiview calibration, ``(GY, GX, 3)`` ``illumination``. The full-resolution maps are
+multiview calibration, ``(GY, GX, 3)`` ``illumination`` and, from models with per-view
+terms, ``multiview_view_gain`` ``(V,)``, ``multiview_ambient`` and ``multiview_view_up``
+``(V, 3)`` (:meth:`seacolour.multiview.MultiviewFit.to_header`). The full-resolution maps are
 interpolated again on load.
 """
 
@@ -33,7 +35,7 @@ import seacolour
 from seacolour.correct import MODES, CorrectionParams
 from seacolour.exposure import ExposureFit
 from seacolour.fit import AttenuationFit
-from seacolour.multiview import MultiviewFit, Rig
+from seacolour.multiview import MultiviewFit
 from seacolour.survey.io import write_bytes_atomic
 
 __all__ = ["FORMAT", "VERSION", "load_model", "model_summary", "save_model"]
@@ -76,14 +78,8 @@ def model_bytes(params: CorrectionParams, *, survey: dict | None = None) -> byte
     mv = params.multiview
     mv_header = None
     if mv is not None:
-        arrays["illumination"] = mv.illumination
-        mv_header = {"attenuation": mv.attenuation.tolist(),
-                     "backscatter": mv.backscatter.tolist(), "kappa": mv.kappa,
-                     "rig": mv.rig.to_dict(), "rig_fitted": mv.rig_fitted,
-                     "reflectance_mean": mv.reflectance_mean.tolist(),
-                     "reflectance_std": mv.reflectance_std.tolist(),
-                     "residual": mv.residual.tolist(), "observations": mv.n_observations,
-                     "points": mv.n_points}
+        mv_header, mv_arrays = mv.to_header()
+        arrays.update(mv_arrays)
     header = {
         "format": FORMAT,
         "version": VERSION,
@@ -248,15 +244,7 @@ def _params_from(header: dict, arrays: dict[str, np.ndarray]) -> CorrectionParam
     multiview = None
     mv = header.get("multiview")
     if mv is not None:
-        multiview = MultiviewFit(
-            height=height, width=width, attenuation=np.array(mv["attenuation"]),
-            illumination=arrays["illumination"], backscatter=np.array(mv["backscatter"]),
-            kappa=float(mv["kappa"]), rig=Rig.from_dict(mv["rig"]),
-            rig_fitted=bool(mv["rig_fitted"]),
-            reflectance_mean=np.array(mv["reflectance_mean"]),
-            reflectance_std=np.array(mv["reflectance_std"]),
-            residual=np.array(mv["residual"]), n_observations=int(mv["observations"]),
-            n_points=int(mv["points"]))
+        multiview = MultiviewFit.from_header(mv, arrays, height, width)
     return CorrectionParams(
         mode=mode, target_mean=float(target["mean"]), target_std=float(target["std"]),
         height=height, width=width, global_mean=arrays["global_mean"],

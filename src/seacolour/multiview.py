@@ -8,32 +8,65 @@ use: the *same surface point seen from several images* at different ranges and p
 positions, whose reflectance must agree whatever its colour. This module fits, per channel
 λ, a physical image-formation model to those correspondences::
 
-    I_ij = R_i · A(u, v) · Σ_k w_k exp(-b r_k) · exp(-b d_ij) + B (1 - exp(-κ d_ij))
-    w_k  = beam_k · cos_k / r_k²
+    I_ij = G_j R_i A(u, v) [Σ_k P_k β(θ_k) w_k exp(-b r_k) + E_j f(n)] exp(-b d_ij)
+           + B (1 - exp(-κ d_ij))
+    w_k  = cos_k / r_k²,   f(n) = s max(0, n·up) + (1 - s) (1 + n·up) / 2
 
-for surface point ``i`` seen in view ``j`` at pixel ``(u, v)`` and range ``d_ij``: ``R_i``
-its reflectance (free, one per point: no grey-world assumption), ``A`` a smooth
-illumination and vignetting map over the image (bilinear on a coarse grid, with a
-second-difference smoothness prior), ``b(λ)`` the water's attenuation shared by all pixels,
-the strobes ``k`` of a :class:`Rig` (inverse square and attenuation along the light path
-``r_k``, the cosine of incidence from the surface normal, a ``cos^p`` beam fall-off about
-each strobe's axis; positions given in a rig file or fitted) and a backscatter term ``B``
-rising with range at rate ``κ``.
+for surface point ``i`` seen in view ``j`` at pixel ``(u, v)`` and range ``d_ij``:
+
+* ``R_i`` its reflectance (free, one per point: no grey-world assumption);
+* ``A`` a smooth illumination and vignetting map over the image (bilinear on a coarse grid,
+  with a second-difference smoothness prior);
+* ``b(λ)`` the water's attenuation shared by all pixels (Eq. 3, along both light paths);
+* ``G_j`` the view's exposure gain (log gains sum to zero). The strobe term fixes the
+  inverse-square fall-off, but not the attenuation: in a survey that looks straight down,
+  ``b d`` is nearly a view term (the altitude) plus a point term (the relief) plus a pixel
+  term (the obliquity), which the gains, the reflectances and the map absorb (a simulated
+  nadir survey fitted its 1% noise as well with ``b`` = -0.05 as with the true 0.12 /m).
+  So the log gains are kept uncorrelated with the views' mean range, as
+  :mod:`seacolour.exposure` keeps its range-constrained gains: ``b`` comes from how
+  brightness follows range between views, the gains take the rest (an auto-exposure that
+  follows the altitude biases ``b``; nothing in the images can tell the two apart);
+* the strobes ``k`` of a :class:`Rig`: inverse square and attenuation along the light path
+  ``r_k``, the cosine of incidence from the surface normal, a relative power ``P_k(λ)``
+  (``P_0 = 1``: the first strobe's level is in ``A``) and a beam profile ``β(θ)``, a free
+  smooth function of the angle off the strobe's axis (piecewise linear in the log domain
+  on :data:`BEAM_KNOTS`, ``β(0) = 1``, with a second-difference smoothness prior) that
+  replaces the ``cos^p`` of older models (those still load and correct as before);
+* ambient, downwelling light (the paper's Sec. III names it as future work): a per-view
+  strength ``E_j(λ)`` times ``f(n)``, a blend (:data:`AMBIENT_DIRECT`) of directional
+  light from ``up`` and an isotropic upper hemisphere (whose irradiance on a surface tilted
+  by θ is ``(1 + cos θ) / 2``). ``up`` is the survey's mean viewing direction reversed (the
+  SfM frame has no gravity; a downward-looking survey views along it on average), turned
+  into each view's camera frame;
+* a backscatter term ``B`` rising with range at rate ``κ``.
+
+``lighting`` picks the terms: ``"strobes"`` (no ambient), ``"sun"`` (no strobes: a sunlit
+survey as in Sea-thru's model, attenuation and backscatter per channel; the view's sunlight
+strength and its exposure are then one factor), ``"both"``, or ``"auto"``: both are fitted
+and a term whose share of the light, or whose gain in agreement across views, is below
+:data:`NEGLIGIBLE_SHARE` is dropped, the reason recorded in :attr:`MultiviewFit.notes`.
 
 Fit (per channel): in the log domain the model is linear in ``log R_i``, the log
-illumination nodes and ``b`` once the strobe sum is linearised in ``b`` (Gauss-Newton); the
-reflectances are eliminated per point (variable projection), leaving a small normal system,
-solved with Huber-weighted iteratively reweighted least squares (shadows, specks and
-misregistrations are outliers). The backscatter of each channel and the rig's strobe offset
-and tilt are found by 1-D searches on the robust residual scale (the misfit is smallest at
-the true values: backscatter bends the log-linear relation, strobe parallax changes the
-range dependence across the image). The global colour balance is then grey world on the
-fitted reflectances (target mean and standard deviation, Eq. 13-14), the only place the
-grey-world assumption remains.
+illumination nodes and the log gains; ``b``, the strobe powers, the beam profile and the
+ambient strengths enter through the log of the light sum, which is linearised (Gauss-Newton,
+damped). The reflectances are eliminated per point (variable projection), leaving a small
+normal system, solved by iteratively reweighted least squares, Huber first and then, in the
+later iterations, no weight at all beyond 4.685 robust standard deviations (Tukey's cut-off),
+so that marine snow, fish, glints, shadows and misregistrations lose all weight.
+Observations at grazing incidence (normal unreliable) are left out; :class:`SurfaceObserver`
+also leaves out those at depth edges. The per-view gains of the three channels are pooled
+(exposure is colour-neutral) and the channels refitted with them. The backscatter of each
+channel and the rig's strobe offset and tilt are found by 1-D searches on the robust
+residual scale. The global colour balance is then grey world on the fitted reflectances
+(target mean and standard deviation, Eq. 13-14), the only place the grey-world assumption
+remains.
 
 Correction (:func:`correct_multiview`): from the range map and the camera rays each pixel
 has its 3D point and surface normal in the camera frame, hence every term of the model;
-``R = (I - B (1 - exp(-κ d))) / (A G)`` is balanced to the target.
+``R = (I - B (1 - exp(-κ d))) / (G A L)`` is balanced to the target. Pixels at depth
+discontinuities take the range (hence the lighting) of their surroundings, so that a mesh
+silhouette a few pixels off leaves no halo.
 """
 
 from __future__ import annotations
@@ -52,6 +85,10 @@ from seacolour.fit import check_target
 from seacolour.sfm.model import View
 
 __all__ = [
+    "AMBIENT_DIRECT",
+    "BEAM_KNOTS",
+    "LIGHTINGS",
+    "NEGLIGIBLE_SHARE",
     "MultiviewFit",
     "Observations",
     "Rig",
@@ -65,8 +102,49 @@ __all__ = [
 DEFAULT_GRID = (12, 9)  # illumination nodes across x (u) and y (v)
 DEFAULT_KAPPA = 0.8  # 1/m: backscatter saturates over a metre or two
 _MIN_COS = 0.05  # incidence cosines below this are grazing: the normal is unreliable there
+_MIN_VIEW_COS = 0.2  # observations seen this obliquely (> 78 deg) are left out of the fit
 _HUBER = 1.345
+_TUKEY = 4.685
 _SEARCH_POINTS = 6000  # points used while searching backscatter and rig offsets
+
+BEAM_KNOTS = np.arange(0.0, 81.0, 10.0)
+"""Angles off a strobe's axis (degrees) at which the log beam profile is a free value
+(linear in between, held beyond the last). Ten degrees resolve a reflector's ring and soft
+edge; survey strobes light the camera's field with the inner 60-70 degrees of their beam."""
+
+BEAM_SMOOTHNESS = 1e-4
+"""Weight, per observation, of the beam profile's second-difference prior (log units per
+knot²): a reflector's profile bends over tens of degrees, not from knot to knot."""
+
+BEAM_RIDGE = 0.1
+"""Pull of the log beam profile to ``cos^p`` and of the strobes' log powers to equal, per
+unit of :data:`BEAM_SMOOTHNESS`."""
+
+AMBIENT_DIRECT = 0.5
+"""Share of the downwelling light that comes from straight above (``max(0, n·up)``); the rest
+is isotropic over the upper hemisphere (``(1 + n·up) / 2``). Under water sunlight is
+scattered into a broad cone about the vertical: half and half is between the two limits."""
+
+LIGHTINGS = ("auto", "strobes", "sun", "both")
+
+NEGLIGIBLE_SHARE = 0.03
+"""``lighting="auto"``: the strobes are dropped where they give less than this share of the
+light at the median observation in every channel; the ambient term where its share is below
+it in every channel, or where it lowers the disagreement across views by less than this
+fraction in every channel (it can take a part of the strobes' light, which it then does
+not explain better)."""
+
+_GAIN_RIDGE = 1e-4  # weak pull of each log gain to 0 (views without overlap stay at 1)
+_AMBIENT_POOL = 0.05  # pull of each view's ambient strength to the survey's, per view's data
+_DAMPING = 0.05  # Levenberg-Marquardt damping of the nonlinear light parameters
+
+ILLUMINATION_RIDGE = 0.1
+"""With the physical light model, pull of each illumination node to 0 (log), as a share of a
+node's mean data. The strobes' beam and powers change the light across the image almost as
+a free map does (only their parallax tells them apart), so a free map would take their
+part and leave them unidentified; the map keeps what the physical terms leave (the lens's
+vignetting, radial about the optical axis, goes mostly into the beam profile, whose angle
+off the strobe's axis is close to the ray's)."""
 
 
 # --------------------------------------------------------------------------------------
@@ -84,7 +162,8 @@ class Rig:
     axes : numpy.ndarray
         ``(K, 3)`` unit beam axes.
     beam_exponent : float
-        Beam fall-off ``cos(angle from axis) ** p``.
+        Beam fall-off ``cos(angle from axis) ** p`` of models without a fitted beam profile
+        (and the profile's starting point).
     """
 
     positions: np.ndarray
@@ -150,46 +229,113 @@ def read_rig(path: str | os.PathLike) -> Rig:
 
 
 @njit(cache=True, nogil=True)
-def _strobe_light(x, n, positions, axes, p, min_cos, weight, reach):
+def _strobe_geometry(x, n, positions, axes, min_cos, weight, along, reach):
     """For a surface point ``x`` with normal ``n`` (camera frame), each strobe's
-    ``w_k = beam cos / r_k²`` into ``weight`` and its distance ``r_k`` into ``reach``."""
+    ``w_k = cos / r_k²`` into ``weight``, the cosine of the angle off its axis into
+    ``along`` and its distance ``r_k`` into ``reach``."""
     for s in range(positions.shape[0]):
         r2 = 0.0
         for k in range(3):
             r2 += (x[k] - positions[s, k]) ** 2
         r = math.sqrt(r2)
-        along = 0.0
+        cos_axis = 0.0
         facing = 0.0
         for k in range(3):
             unit = (x[k] - positions[s, k]) / r
-            along += unit * axes[s, k]
+            cos_axis += unit * axes[s, k]
             facing -= unit * n[k]
-        along = max(along, 0.0)
-        beam = along * along if p == 2.0 else along ** p
-        weight[s] = beam * max(facing, min_cos) / r2
+        weight[s] = max(facing, min_cos) / r2
+        along[s] = cos_axis
         reach[s] = r
 
 
 @njit(cache=True, nogil=True)
-def _light_kernel(points, normals, positions, axes, p, min_cos, w, r):
+def _beam(cos_axis, p, knots, profile):
+    """Beam factor at ``cos_axis``: ``cos^p`` without knots, else ``exp`` of the log profile
+    (piecewise linear in degrees off the axis, held beyond the last knot); 0 behind."""
+    if cos_axis <= 0.0:
+        return 0.0
+    if knots.shape[0] == 0:
+        return cos_axis * cos_axis if p == 2.0 else cos_axis ** p
+    theta = math.degrees(math.acos(min(cos_axis, 1.0)))
+    last = knots.shape[0] - 1
+    if theta >= knots[last]:
+        return math.exp(profile[last])
+    j = 0
+    while theta > knots[j + 1]:
+        j += 1
+    t = (theta - knots[j]) / (knots[j + 1] - knots[j])
+    return math.exp((1.0 - t) * profile[j] + t * profile[j + 1])
+
+
+@njit(cache=True, nogil=True)
+def _strobe_light(x, n, positions, axes, p, min_cos, weight, reach):
+    """``w_k = beam cos / r_k²`` (``cos^p`` beam) into ``weight``, ``r_k`` into ``reach``."""
+    along = np.empty(positions.shape[0])
+    empty = np.empty(0)
+    _strobe_geometry(x, n, positions, axes, min_cos, weight, along, reach)
+    for s in range(positions.shape[0]):
+        weight[s] *= _beam(along[s], p, empty, empty)
+
+
+@njit(cache=True, nogil=True)
+def _geometry_kernel(points, normals, positions, axes, min_cos, w, along, r):
     for i in range(points.shape[0]):
-        _strobe_light(points[i], normals[i], positions, axes, p, min_cos, w[:, i], r[:, i])
+        _strobe_geometry(points[i], normals[i], positions, axes, min_cos, w[:, i], along[:, i],
+                         r[:, i])
+
+
+def _geometry(points: np.ndarray, normals: np.ndarray, rig: Rig
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per strobe ``w_k = cos / r²``, the cosine off its axis and ``r_k``, each ``(K, M)``."""
+    w = np.empty((len(rig.positions), len(points)))
+    along, r = np.empty_like(w), np.empty_like(w)
+    _geometry_kernel(np.ascontiguousarray(points, dtype=np.float64),
+                     np.ascontiguousarray(normals, dtype=np.float64), rig.positions, rig.axes,
+                     _MIN_COS, w, along, r)
+    return w, along, r
 
 
 def _light(points: np.ndarray, normals: np.ndarray, rig: Rig
            ) -> tuple[np.ndarray, np.ndarray]:
-    """Per strobe ``w_k = beam cos / r²`` and ``r_k`` for camera-frame points, ``(K, M)``."""
-    w = np.empty((len(rig.positions), len(points)))
-    r = np.empty_like(w)
-    _light_kernel(np.ascontiguousarray(points, dtype=np.float64),
-                  np.ascontiguousarray(normals, dtype=np.float64), rig.positions, rig.axes,
-                  float(rig.beam_exponent), _MIN_COS, w, r)
+    """Per strobe ``w_k = beam cos / r²`` (``cos^p`` beam) and ``r_k``, ``(K, M)``."""
+    w, along, r = _geometry(points, normals, rig)
+    p = rig.beam_exponent
+    w *= np.where(along > 0, np.maximum(along, 0.0) ** p, 0.0)
     return w, r
+
+
+def _beam_basis(along: np.ndarray, knots: np.ndarray) -> np.ndarray:
+    """``(K, M, J)`` hat-function weights of each strobe's angle off axis on the knots
+    (rows of zeros behind a strobe): ``log β = basis @ profile``."""
+    theta = np.degrees(np.arccos(np.clip(along, -1.0, 1.0)))
+    pos = np.interp(theta, knots, np.arange(len(knots), dtype=np.float64))
+    j0 = np.clip(np.floor(pos).astype(np.int64), 0, len(knots) - 2)
+    t = pos - j0
+    out = np.zeros((*along.shape, len(knots)))
+    np.put_along_axis(out, j0[..., None], (1.0 - t)[..., None], axis=-1)
+    np.put_along_axis(out, j0[..., None] + 1, t[..., None], axis=-1)
+    out[along <= 0] = 0.0
+    return out
+
+
+def cos_profile(p: float, knots: np.ndarray = BEAM_KNOTS) -> np.ndarray:
+    """The log beam profile of ``cos^p`` at the knots (a profile's starting point)."""
+    return p * np.log(np.cos(np.radians(np.asarray(knots, dtype=np.float64))))
+
+
+def ambient_factor(normals: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """``f(n)`` of the ambient term for unit normals ``(..., 3)`` and ``up`` (same frame)."""
+    c = np.clip(np.sum(normals * up, axis=-1), -1.0, 1.0)
+    return AMBIENT_DIRECT * np.maximum(c, 0.0) + (1.0 - AMBIENT_DIRECT) * 0.5 * (1.0 + c)
 
 
 # --------------------------------------------------------------------------------------
 # Correspondences
 # --------------------------------------------------------------------------------------
+
+_DEFAULT_UP = np.array([0.0, 0.0, -1.0])  # against the optical axis: a camera looking down
+
 
 @dataclass(eq=False)
 class Observations:
@@ -207,6 +353,11 @@ class Observations:
         ``(M, 3)`` its unit surface normal in that frame, facing the camera.
     intensity : numpy.ndarray
         ``(M, 3)`` linear RGB sampled there.
+    view : numpy.ndarray, optional
+        ``(M,)`` int64 index of the view (default: all 0, one view).
+    up : numpy.ndarray, optional
+        ``(M, 3)`` the ambient light's "up" in the view's camera frame (default: against
+        the optical axis, ``(0, 0, -1)``).
     """
 
     point: np.ndarray
@@ -214,6 +365,15 @@ class Observations:
     xc: np.ndarray
     nc: np.ndarray
     intensity: np.ndarray
+    view: np.ndarray | None = None
+    up: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        m = len(self.point)
+        if self.view is None:
+            self.view = np.zeros(m, np.int64)
+        if self.up is None:
+            self.up = np.tile(_DEFAULT_UP, (m, 1))
 
     @classmethod
     def empty(cls) -> Observations:
@@ -233,7 +393,7 @@ class Observations:
         return Observations(*(getattr(self, f)[rows] for f in _FIELDS))
 
 
-_FIELDS = ("point", "uv", "xc", "nc", "intensity")
+_FIELDS = ("point", "uv", "xc", "nc", "intensity", "view", "up")
 
 
 @dataclass(eq=False)
@@ -241,7 +401,14 @@ class SurfaceObserver:
     """Samples, in each image the statistics pass reads, the surface points it sees.
 
     Build with :meth:`of`; call as ``observer(stem, image, ranges)``. Only the survey's
-    registered views take part; the points are area-uniform samples of the mesh.
+    registered views take part; the points are area-uniform samples of the mesh. Each
+    observation's normal is the one the correction uses at that pixel
+    (:func:`smooth_normals` of the range map: the mesh at the accuracy it is rendered
+    with, so that fit and correction agree), the mesh face's where that is unknown;
+    observations within :func:`seacolour.rangemap.depth_edges` of a depth discontinuity
+    are left out (their range and normal are the least certain). :attr:`stems` numbers
+    the views (:attr:`Observations.view`); :attr:`up` is the survey's mean viewing
+    direction reversed (world frame), the ambient light's "up".
     """
 
     points: np.ndarray = field(repr=False)
@@ -249,6 +416,8 @@ class SurfaceObserver:
     views: dict[str, View] = field(repr=False)
     culler: object = field(repr=False)
     tolerance: float = 0.02
+    stems: tuple[str, ...] = ()
+    up: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]), repr=False)
 
     @classmethod
     def of(cls, vertices: np.ndarray, faces: np.ndarray, views: Sequence[View],
@@ -260,7 +429,9 @@ class SurfaceObserver:
         tri = vertices[faces[face]]
         normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
-        return cls(points, normals, {v.stem: v for v in views}, ViewCuller(points))
+        views = list(views)
+        return cls(points, normals, {v.stem: v for v in views}, ViewCuller(points),
+                   stems=tuple(sorted(v.stem for v in views)), up=survey_up(views))
 
     def __call__(self, stem: str, image: np.ndarray, ranges: np.ndarray | None
                  ) -> Observations:
@@ -274,12 +445,53 @@ class SurfaceObserver:
         x = self.points[index]
         dist = np.linalg.norm(x - view.centre, axis=1)
         clean = _clean_footprint(ranges, uv, dist, self.tolerance)
-        index, uv, x = index[clean], uv[clean], x[clean]
+        edges = _depth_edges(ranges)
+        h, w = ranges.shape
+        col = np.clip(np.floor(uv[:, 0]).astype(np.int64), 0, w - 1)
+        row = np.clip(np.floor(uv[:, 1]).astype(np.int64), 0, h - 1)
+        clean &= ~edges[row, col]
+        index, uv, x, row, col = index[clean], uv[clean], x[clean], row[clean], col[clean]
         xc = x @ view.rotation.T + view.translation
         nc = self.normals[index] @ view.rotation.T
         nc[np.einsum("ij,ij->i", nc, xc) > 0] *= -1.0  # face the camera
+        if (view.camera.height, view.camera.width) == ranges.shape:
+            rendered = smooth_normals(_without_edges(ranges, edges),
+                                      view.camera.pixel_rays().astype(np.float32))[row, col]
+            known = np.isfinite(rendered).all(axis=1)
+            nc[known] = rendered[known]
+        number = self.stems.index(stem) if stem in self.stems else 0
+        up = np.tile(view.rotation @ self.up, (len(index), 1))
         return Observations(index.astype(np.int64), uv, xc, nc,
-                            sample_bilinear(image, uv).astype(np.float32))
+                            sample_bilinear(image, uv).astype(np.float32),
+                            np.full(len(index), number, np.int64), up)
+
+
+def survey_up(views: Sequence[View]) -> np.ndarray:
+    """The survey's mean viewing direction reversed (world frame, unit): the "up" of the
+    ambient light where the SfM frame records no gravity."""
+    axes = np.array([v.rotation[2] for v in views]) if len(views) else np.zeros((0, 3))
+    mean = -axes.sum(axis=0)
+    norm = float(np.linalg.norm(mean))
+    return mean / norm if norm > 0 else np.array([0.0, 0.0, 1.0])
+
+
+def _depth_edges(ranges: np.ndarray) -> np.ndarray:
+    from seacolour.rangemap import depth_edges
+
+    return depth_edges(ranges)
+
+
+def _without_edges(ranges: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """The range map with the pixels at depth edges refilled from their surroundings
+    (unknown ranges stay unknown)."""
+    from seacolour.rangemap import inpaint_ranges
+
+    if not edges.any():
+        return ranges
+    filled = inpaint_ranges(ranges, unknown=edges)
+    with np.errstate(invalid="ignore"):
+        filled[~(np.isfinite(ranges) & (ranges > 0))] = np.nan
+    return filled
 
 
 # --------------------------------------------------------------------------------------
@@ -303,7 +515,7 @@ class MultiviewFit:
     kappa : float
         Backscatter rate κ (1/m).
     rig : Rig
-        The strobes (fitted or given).
+        The strobes (fitted or given; unused with ``lighting="sun"``).
     rig_fitted : bool
         Whether the rig's offset and tilt were fitted.
     reflectance_mean, reflectance_std : numpy.ndarray
@@ -314,6 +526,27 @@ class MultiviewFit:
         that the model leaves, about a relative error.
     n_observations, n_points : int
         Correspondences behind the fit.
+    lighting : {"strobes", "sun", "both"}
+        The light terms of the model.
+    strobe_power : numpy.ndarray, optional
+        ``(K, 3)`` relative power of each strobe per channel (first row 1); None: all 1.
+    beam_knots : numpy.ndarray, optional
+        ``(J,)`` degrees off the strobe axis of the beam profile's nodes; None: the rig's
+        ``cos^p`` beam (models saved before beam profiles were fitted).
+    beam_profile : numpy.ndarray, optional
+        ``(J, 3)`` log beam factor at the knots per channel (0 on the axis).
+    views : tuple of str
+        Image stems of the per-view terms below.
+    view_gain : numpy.ndarray, optional
+        ``(V,)`` exposure gain of each view relative to the exposures the images were
+        divided by before the fit (geometric mean 1).
+    ambient : numpy.ndarray, optional
+        ``(V, 3)`` ambient (downwelling) light strength per view and channel, in the units of
+        the strobe term (with ``lighting="sun"``: the whole light, exposure included).
+    view_up : numpy.ndarray, optional
+        ``(V, 3)`` the ambient light's "up" in each view's camera frame.
+    notes : dict
+        Why the lighting is what it is (``lighting="auto"``) and other fit decisions.
     """
 
     height: int
@@ -329,6 +562,15 @@ class MultiviewFit:
     residual: np.ndarray
     n_observations: int
     n_points: int
+    lighting: str = "strobes"
+    strobe_power: np.ndarray | None = None
+    beam_knots: np.ndarray | None = None
+    beam_profile: np.ndarray | None = None
+    views: tuple[str, ...] = ()
+    view_gain: np.ndarray | None = None
+    ambient: np.ndarray | None = None
+    view_up: np.ndarray | None = None
+    notes: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for name in ("attenuation", "backscatter", "reflectance_mean", "reflectance_std",
@@ -347,6 +589,66 @@ class MultiviewFit:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.lighting not in ("strobes", "sun", "both"):
+            raise ValueError(f"lighting must be 'strobes', 'sun' or 'both', got "
+                             f"{self.lighting!r}")
+        k = len(self.rig.positions)
+        v = len(self.views)
+        object.__setattr__(self, "views", tuple(str(s) for s in self.views))
+        for name, shape, positive in (("strobe_power", (k, 3), True),
+                                      ("view_gain", (v,), True), ("ambient", (v, 3), False),
+                                      ("view_up", (v, 3), False)):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            value = np.asarray(value, dtype=np.float64)
+            bad_sign = (value <= 0).any() if positive else (
+                name != "view_up" and (value < 0).any())
+            if value.shape != shape or not np.isfinite(value).all() or bad_sign:
+                raise ValueError(f"{name} must be a finite {'positive ' if positive else ''}"
+                                 f"array of shape {shape}, got {value!r}")
+            object.__setattr__(self, name, value)
+        if (self.beam_knots is None) != (self.beam_profile is None):
+            raise ValueError("beam_knots and beam_profile go together (both or neither)")
+        if self.beam_knots is not None:
+            knots = np.asarray(self.beam_knots, dtype=np.float64)
+            profile = np.asarray(self.beam_profile, dtype=np.float64)
+            if knots.ndim != 1 or len(knots) < 2 or not (np.diff(knots) > 0).all() \
+                    or knots[0] != 0 or knots[-1] >= 90 or profile.shape != (len(knots), 3) \
+                    or not np.isfinite(profile).all():
+                raise ValueError(f"beam_knots must increase from 0 to below 90 degrees and "
+                                 f"beam_profile be finite (J, 3), got {knots!r}, "
+                                 f"{profile.shape}")
+            object.__setattr__(self, "beam_knots", knots)
+            object.__setattr__(self, "beam_profile", profile)
+        if not isinstance(self.notes, dict):
+            raise ValueError(f"notes must be a dict, got {type(self.notes).__name__}")
+
+    @property
+    def has_strobes(self) -> bool:
+        return self.lighting in ("strobes", "both")
+
+    @property
+    def has_ambient(self) -> bool:
+        return self.lighting in ("sun", "both")
+
+    def view_terms(self, stem: str | None) -> tuple[float, np.ndarray, np.ndarray]:
+        """Exposure gain, ambient strength ``(3,)`` and up ``(3,)`` of the image ``stem``:
+        its own where it took part in the fit, else gain 1 and the survey's median ambient
+        and mean up."""
+        if stem is not None and stem in self.views:
+            i = self.views.index(stem)
+            gain = 1.0 if self.view_gain is None else float(self.view_gain[i])
+            ambient = np.zeros(3) if self.ambient is None else self.ambient[i]
+            up = _DEFAULT_UP if self.view_up is None else self.view_up[i]
+            return gain, ambient, up
+        ambient = np.zeros(3) if self.ambient is None or not len(self.ambient) \
+            else np.median(self.ambient, axis=0)
+        up = _DEFAULT_UP
+        if self.view_up is not None and len(self.view_up):
+            mean = self.view_up.mean(axis=0)
+            up = mean / max(float(np.linalg.norm(mean)), 1e-12)
+        return 1.0, ambient, up
 
     def log_illumination(self) -> np.ndarray:
         """``(height, width, 3)`` float32 log illumination at every pixel centre (computed
@@ -363,15 +665,79 @@ class MultiviewFit:
             object.__setattr__(self, "_log_illumination", cached)
         return cached
 
+    def to_header(self) -> tuple[dict, dict[str, np.ndarray]]:
+        """The model file's ``multiview`` header entry and arrays (:mod:`seacolour.model`)."""
+        header = {"attenuation": self.attenuation.tolist(),
+                  "backscatter": self.backscatter.tolist(), "kappa": self.kappa,
+                  "rig": self.rig.to_dict(), "rig_fitted": self.rig_fitted,
+                  "reflectance_mean": self.reflectance_mean.tolist(),
+                  "reflectance_std": self.reflectance_std.tolist(),
+                  "residual": self.residual.tolist(), "observations": self.n_observations,
+                  "points": self.n_points, "lighting": self.lighting,
+                  "strobe_power": None if self.strobe_power is None
+                  else self.strobe_power.tolist(),
+                  "beam_knots": None if self.beam_knots is None else self.beam_knots.tolist(),
+                  "beam_profile": None if self.beam_profile is None
+                  else self.beam_profile.tolist(),
+                  "views": list(self.views), "notes": self.notes}
+        arrays = {"illumination": self.illumination}
+        for name in ("view_gain", "ambient", "view_up"):
+            value = getattr(self, name)
+            if value is not None:
+                arrays[f"multiview_{name}"] = value
+        return header, arrays
+
+    @classmethod
+    def from_header(cls, header: dict, arrays: dict[str, np.ndarray], height: int,
+                    width: int) -> MultiviewFit:
+        """Inverse of :meth:`to_header`; headers written before strobe powers, beam profiles,
+        ambient light and per-view gains give the model they described (``cos^p`` beam)."""
+        def optional(name: str):
+            value = header.get(name)
+            return None if value is None else np.array(value, dtype=np.float64)
+
+        return cls(height=height, width=width, attenuation=np.array(header["attenuation"]),
+                   illumination=arrays["illumination"],
+                   backscatter=np.array(header["backscatter"]), kappa=float(header["kappa"]),
+                   rig=Rig.from_dict(header["rig"]), rig_fitted=bool(header["rig_fitted"]),
+                   reflectance_mean=np.array(header["reflectance_mean"]),
+                   reflectance_std=np.array(header["reflectance_std"]),
+                   residual=np.array(header["residual"]),
+                   n_observations=int(header["observations"]), n_points=int(header["points"]),
+                   lighting=str(header.get("lighting", "strobes")),
+                   strobe_power=optional("strobe_power"), beam_knots=optional("beam_knots"),
+                   beam_profile=optional("beam_profile"),
+                   views=tuple(header.get("views") or ()),
+                   view_gain=arrays.get("multiview_view_gain"),
+                   ambient=arrays.get("multiview_ambient"),
+                   view_up=arrays.get("multiview_view_up"),
+                   notes=dict(header.get("notes") or {}))
+
     def summary(self) -> dict:
         """JSON-able physical parameters (what ``inspect`` and the report show)."""
         channels = ("R", "G", "B")
-        return {"attenuation": dict(zip(channels, self.attenuation.tolist(), strict=True)),
-                "backscatter": dict(zip(channels, self.backscatter.tolist(), strict=True)),
-                "kappa": self.kappa, "rig": self.rig.to_dict(), "rig_fitted": self.rig_fitted,
-                "residual": dict(zip(channels, self.residual.tolist(), strict=True)),
-                "illumination_grid": list(self.illumination.shape[:2]),
-                "observations": self.n_observations, "points": self.n_points}
+
+        def per_channel(values) -> dict:
+            return dict(zip(channels, np.asarray(values, dtype=float).tolist(), strict=True))
+
+        out = {"attenuation": per_channel(self.attenuation),
+               "backscatter": per_channel(self.backscatter),
+               "kappa": self.kappa, "rig": self.rig.to_dict(), "rig_fitted": self.rig_fitted,
+               "residual": per_channel(self.residual),
+               "illumination_grid": list(self.illumination.shape[:2]),
+               "observations": self.n_observations, "points": self.n_points,
+               "lighting": self.lighting, "notes": self.notes}
+        if self.strobe_power is not None:
+            out["strobe_power"] = [per_channel(p) for p in self.strobe_power]
+        if self.beam_knots is not None:
+            out["beam_profile"] = {"degrees": self.beam_knots.tolist(),
+                                   **{c: np.exp(self.beam_profile[:, k]).tolist()
+                                      for k, c in enumerate(channels)}}
+        if self.ambient is not None and len(self.ambient):
+            out["ambient"] = per_channel(np.median(self.ambient, axis=0))
+        if self.view_gain is not None and len(self.view_gain):
+            out["view_gain_spread"] = float(self.view_gain.max() / self.view_gain.min())
+        return out
 
 
 class _Problem:
@@ -383,15 +749,22 @@ class _Problem:
 
         self.args = (height, width, grid, smoothness)
         _, self.point = np.unique(obs.point, return_inverse=True)
+        self.view_ids, self.view = np.unique(obs.view, return_inverse=True)
         self.n_points = int(self.point.max()) + 1 if len(self.point) else 0
+        self.n_views = len(self.view_ids)
         self.obs = obs
         self.intensity = obs.intensity.astype(np.float64)
         self.d = np.linalg.norm(obs.xc, axis=1)
+        self.ambient = ambient_factor(obs.nc, obs.up)
+        count = np.maximum(np.bincount(self.view, minlength=self.n_views), 1)
+        self.view_range = np.bincount(self.view, self.d, minlength=self.n_views) / count
         m = len(obs)
         self.phi = sp.csr_matrix(_bilinear_weights(obs.uv, height, width, grid),
                                  shape=(m, grid[0] * grid[1]))
         self.group = sp.csr_matrix((np.ones(m), (self.point, np.arange(m))),
                                    shape=(self.n_points, m))
+        self.views = sp.csr_matrix((np.ones(m), (np.arange(m), self.view)),
+                                   shape=(m, self.n_views))
         self.penalty = smoothness * m * _second_differences(*grid)
 
     def subset(self, n_points: int, seed: int = 0) -> _Problem:
@@ -401,8 +774,8 @@ class _Problem:
         keep = np.random.default_rng(seed).choice(self.n_points, n_points, replace=False)
         return _Problem(self.obs.take(np.isin(self.point, keep)), *self.args)
 
-    def light(self, rig: Rig) -> tuple[np.ndarray, np.ndarray]:
-        return _light(self.obs.xc, self.obs.nc, rig)
+    def light(self, rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return _geometry(self.obs.xc, self.obs.nc, rig)
 
 
 def _bilinear_weights(uv: np.ndarray, height: int, width: int, grid: tuple[int, int]):
@@ -437,6 +810,17 @@ def _second_differences(gx: int, gy: int) -> np.ndarray:
     return d.T @ d
 
 
+@dataclass(frozen=True)
+class _Spec:
+    """Which terms a channel solve fits."""
+
+    strobes: bool = True
+    ambient: bool = False  # the ambient term (fitted strengths unless sun-only)
+    beam: bool = False  # the beam profile and the strobe powers (else cos^p, equal powers)
+    gains: bool = False  # per-view log gains (sum zero)
+    p: float = 2.0  # the cos^p beam, and the profile's start
+
+
 @dataclass
 class _ChannelFit:
     b: float
@@ -444,44 +828,174 @@ class _ChannelFit:
     rho: np.ndarray
     scale: float  # robust residual scale (1.4826 MAD): what the fit reports
     loss: float  # mean Huber loss / delta² at a fixed threshold delta: smooth, for searches
+    log_power: np.ndarray | None = None  # (S,) with 0 first
+    profile: np.ndarray | None = None  # (J,) log beam with 0 first
+    gamma: np.ndarray | None = None  # (V,) log gains
+    ambient: np.ndarray | None = None  # (V,) ambient strengths
+    ambient_share: float = 0.0  # median share of the ambient term in the light
 
 
-def _solve_channel(prob: _Problem, intensity: np.ndarray, light: tuple[np.ndarray, np.ndarray],
-                   backscatter: float, kappa: float, iterations: int,
-                   delta: float = 0.05) -> _ChannelFit:
-    """IRLS + Gauss-Newton fit of one channel for a given rig and backscatter."""
+def _solve_channel(prob: _Problem, intensity: np.ndarray,
+                   light: tuple[np.ndarray, np.ndarray, np.ndarray], backscatter: float,
+                   kappa: float, iterations: int, delta: float = 0.05, spec: _Spec = _Spec(),
+                   gamma: np.ndarray | None = None, tukey: bool = True) -> _ChannelFit:
+    """IRLS + damped Gauss-Newton fit of one channel for a given rig and backscatter.
+
+    ``gamma``: fixed per-view log gains (else fitted when ``spec.gains``); ``tukey``: no
+    weight beyond Tukey's cut-off in the later iterations (else Huber throughout: a smoother
+    loss for searches).
+    """
     import scipy.sparse as sp
 
-    w, r = light
+    w, along, r = light
+    m, v = len(prob.d), prob.n_views
     signal = intensity - backscatter * (1.0 - np.exp(-kappa * prob.d))
-    good = (signal > 1e-5) & np.isfinite(signal) & np.isfinite(w).all(axis=0) \
-        & (w.sum(axis=0) > 0)
+    lit = np.zeros(m, bool)
+    if spec.strobes:
+        lit |= (w * (along > 0)).sum(axis=0) > 0
+    if spec.ambient:
+        lit |= prob.ambient > 0
+    good = (signal > 1e-5) & np.isfinite(signal) & lit
     y = np.log(np.where(good, signal, 1.0))
     weight = good.astype(np.float64)
-    k = prob.phi.shape[1]
-    b, alpha = 0.1, np.zeros(k)
+    n_alpha = prob.phi.shape[1]
+    n_strobes = w.shape[0]
+    b = 0.1
+    log_power = np.zeros(n_strobes)
+    profile = cos_profile(spec.p) if spec.beam else None
+    basis = _beam_basis(along, BEAM_KNOTS) if spec.strobes and spec.beam else None
+    fit_gains = spec.gains and gamma is None
+    gam = np.zeros(v) if gamma is None else np.asarray(gamma, dtype=np.float64)
+    fit_ambient = spec.ambient and spec.strobes  # sun only: the gains are the strengths
+    amb = np.ones(v) if spec.ambient else np.zeros(v)
+    if fit_ambient:
+        w0 = (w * np.where(along > 0, np.maximum(along, 0.0) ** spec.p, 0.0)).sum(axis=0)
+        # start at a tenth of the light: Gauss-Newton then moves it either way
+        amb[:] = 0.1 * float(np.median(w0[good])) / max(float(np.median(prob.ambient)), 1e-12)
+    alpha = np.zeros(n_alpha)
+    # With the physical light model (fitted beam and powers): the free map pulled to 0.
+    physical = spec.strobes and spec.beam
     rho = np.zeros(prob.n_points)
-    scale, loss = np.inf, np.inf
-    for _ in range(iterations):
-        e = w * np.exp(-b * r)
-        total = np.maximum(e.sum(axis=0), 1e-300)
+    scale, loss, share = np.inf, np.inf, 0.0
+    for it in range(iterations):
+        dense, theta0 = [], []
+        strobe_sum = np.zeros(m)
+        strobe_r = np.zeros(m)
+        if spec.strobes:
+            if spec.beam:
+                beam = np.exp(np.einsum("smj,j->sm", basis, profile)) * (along > 0)
+            else:
+                beam = np.where(along > 0, np.maximum(along, 0.0) ** spec.p, 0.0)
+            e = np.exp(log_power)[:, None] * beam * w * np.exp(-b * r)
+            strobe_sum = e.sum(axis=0)
+            strobe_r = (e * r).sum(axis=0)
+        ambient = amb[prob.view] * prob.ambient if spec.ambient else np.zeros(m)
+        total = np.maximum(strobe_sum + ambient, 1e-300)
         f = np.log(total)
-        slope = -(e * r).sum(axis=0) / total  # d f / d b
-        target = np.where(good, y - f + slope * b, 0.0)
-        x = sp.hstack([prob.phi, sp.csr_matrix((slope - prob.d)[:, None])]).tocsr()
-        wx = x.multiply(weight[:, None]).tocsr()
+        dense.append(-strobe_r / total - prob.d)  # d model / d b
+        theta0.append(b)
+        if spec.strobes and spec.beam:
+            for k in range(1, n_strobes):
+                dense.append(e[k] / total)
+                theta0.append(log_power[k])
+            along_knots = np.einsum("sm,smj->mj", e, basis) / total[:, None]
+            for j in range(1, len(BEAM_KNOTS)):
+                dense.append(along_knots[:, j])
+                theta0.append(profile[j])
+        n_light = len(dense)  # b and the light's parameters (the rest are linear)
+        n_dense = len(dense)
+        # Parameters: [illumination nodes | log gains | ambient strengths | b, log powers,
+        # beam profile]; the sparse ones first.
+        blocks = [prob.phi]
+        start = {}
+        offset = n_alpha
+        theta_sparse = [np.zeros(n_alpha)]
+        if fit_gains:
+            blocks.append(prob.views)
+            start["gains"] = offset
+            offset += v
+            theta_sparse.append(np.zeros(v))
+        if fit_ambient:
+            blocks.append(prob.views.multiply((prob.ambient / total)[:, None]).tocsr())
+            start["ambient"] = offset
+            offset += v
+            theta_sparse.append(amb)
+        start["dense"] = offset
+        xv = sp.hstack(blocks[1:]).tocsr() if len(blocks) > 1 else None
+        xd = np.column_stack(dense)
+        theta_lin = np.concatenate([*theta_sparse, theta0])
+        n = offset + n_dense
+        # The model at the current parameters, less its linearisation there (Gauss-Newton).
+        target = y - (f - b * prob.d) + xd @ theta_lin[offset:] \
+            - (0.0 if fit_gains else gam[prob.view])
+        if xv is not None:
+            target += xv @ theta_lin[n_alpha:offset]
+        target = np.where(good, target, 0.0)
+        lhs, rhs, project = _normal_equations(prob.group, prob.phi, xv, xd, weight, target)
         per_point = np.asarray(prob.group @ weight).ravel()
-        live = per_point > 0
-        sx = (prob.group @ wx).toarray()
-        sy = prob.group @ (weight * target)
-        inv = np.where(live, 1.0 / np.where(live, per_point, 1.0), 0.0)
-        lhs = (x.T @ wx).toarray() - sx.T @ (sx * inv[:, None])
-        rhs = wx.T @ target - sx.T @ (sy * inv)
-        lhs[:k, :k] += prob.penalty + 1e-9 * len(y) * np.eye(k)
-        sol = np.linalg.solve(lhs, rhs)
-        rho = (sy - sx @ sol) * inv
-        res = target - x @ sol - rho[prob.point]
-        alpha, b = sol[:k], float(sol[k])
+        lhs[:n_alpha, :n_alpha] += prob.penalty + 1e-9 * m * np.eye(n_alpha)
+        nonlinear = np.arange(offset + 1, offset + n_light)
+        if physical:
+            lhs[:n_alpha, :n_alpha] += ILLUMINATION_RIDGE * m / n_alpha * np.eye(n_alpha)
+        if spec.strobes and spec.beam:
+            j = len(BEAM_KNOTS)
+            second = np.zeros((j - 2, j))
+            for i in range(j - 2):
+                second[i, i:i + 3] = (1.0, -2.0, 1.0)
+            beam_rows = np.arange(offset + n_strobes, offset + n_light)
+            # Smooth departures from the cos^p start: the beam and the free illumination
+            # map change the light across the image almost alike (only the strobes'
+            # parallax tells them apart), so what the data do not ask for stays cos^p.
+            prior = BEAM_SMOOTHNESS * m * (second[:, 1:].T @ second[:, 1:]
+                                           + BEAM_RIDGE * np.eye(j - 1))
+            start_profile = cos_profile(spec.p)[1:]
+            lhs[np.ix_(beam_rows, beam_rows)] += prior
+            rhs[beam_rows] += prior @ start_profile
+            power_rows = np.arange(offset + 1, offset + n_strobes)
+            lhs[power_rows, power_rows] += BEAM_SMOOTHNESS * BEAM_RIDGE * m
+        if fit_gains:
+            g = np.arange(start["gains"], start["gains"] + v)
+            # log gains sum to zero (a common factor is the reflectances'); a weak pull to 0
+            # keeps views without overlap at 1; and they are uncorrelated with the views'
+            # mean range (module docstring: else they take the attenuation)
+            altitude = prob.view_range - prob.view_range.mean()
+            spread = max(float(altitude @ altitude), 1e-12)
+            lhs[np.ix_(g, g)] += m / v * (np.ones((v, v)) / v + _GAIN_RIDGE * np.eye(v)
+                                          + 1e3 * np.outer(altitude, altitude) / spread)
+        if fit_ambient:
+            a = np.arange(start["ambient"], start["ambient"] + v)
+            data = np.diag(lhs)[a]
+            pool = _AMBIENT_POOL * float(np.median(data[data > 0])) if (data > 0).any() else 1.0
+            lhs[np.ix_(a, a)] += pool * (np.eye(v) - np.ones((v, v)) / v) + 1e-12 * np.eye(v)
+            # Downwelling light at the seafloor does not depend on the camera's height above
+            # it: strengths that followed the views' mean range would take the attenuation.
+            altitude = prob.view_range - prob.view_range.mean()
+            lhs[np.ix_(a, a)] += 1e3 * pool * v * np.outer(altitude, altitude) / max(
+                float(altitude @ altitude), 1e-12)
+            nonlinear = np.concatenate([nonlinear, a])
+        if len(nonlinear):
+            damp = _DAMPING * np.maximum(np.diag(lhs)[nonlinear], 1e-12)
+            lhs[nonlinear, nonlinear] += damp
+            rhs[nonlinear] += damp * theta_lin[nonlinear]
+        lhs += 1e-12 * np.eye(n)
+        try:
+            sol = np.linalg.solve(lhs, rhs)
+        except np.linalg.LinAlgError:
+            sol = np.linalg.lstsq(lhs, rhs, rcond=None)[0]
+        fitted, rho = project(sol)
+        res = target - fitted - rho[prob.point]
+        alpha, b = sol[:n_alpha], float(sol[offset])
+        if spec.strobes and spec.beam:
+            log_power[1:] = sol[offset + 1:offset + n_strobes]
+            profile = profile.copy()
+            profile[1:] = sol[offset + n_strobes:offset + n_light]
+        if fit_gains:
+            gam = sol[start["gains"]:start["gains"] + v]
+        if fit_ambient:
+            amb = np.maximum(sol[start["ambient"]:start["ambient"] + v], 0.0)
+            share = float(np.median((ambient / total)[good])) if good.any() else 0.0
+        elif spec.ambient:
+            share = 1.0
         # Points seen once carry no cross-view information: they fit exactly (res 0).
         multi = good & (per_point[prob.point] > weight + 1e-12)
         if not multi.any():
@@ -492,9 +1006,72 @@ def _solve_channel(prob: _Problem, intensity: np.ndarray, light: tuple[np.ndarra
                               delta * (magnitude - 0.5 * delta)).mean()) / delta ** 2
         if not (scale > 0 and math.isfinite(scale)):
             break
-        weight = good * np.minimum(1.0, _HUBER * scale / np.maximum(np.abs(res), 1e-12))
-    return _ChannelFit(b, alpha, rho, scale, loss)
+        size = np.abs(res)
+        weight = good * np.minimum(1.0, _HUBER * scale / np.maximum(size, 1e-12))
+        if tukey and it + 1 >= max(2, iterations // 2):
+            # Then no weight beyond Tukey's 4.685 robust standard deviations: specks of
+            # marine snow, fish and glints are bright by a factor no lighting explains, and
+            # even Huber's weight lets enough of them bend the fit.
+            weight = weight * (size < _TUKEY * scale)
+    return _ChannelFit(b, alpha, rho, scale, loss, log_power, profile,
+                       gam if spec.gains else None, amb if spec.ambient else None, share)
 
+
+def _normal_equations(group, xp, xv, xd: np.ndarray, weight: np.ndarray, target: np.ndarray):
+    """The weighted least-squares system of ``target ~ [xp xv xd] theta + rho[point]`` with
+    the per-point ``rho`` eliminated (variable projection).
+
+    ``xp``: the illumination basis (sparse, but dense once summed per point), ``xv``: the
+    per-view columns (sparse, and sparse per point; None without), ``xd``: a few dense
+    columns. Each product is taken in the form that is cheap for it (sparse products with
+    dense columns, or dense ones with hundreds of view columns, cost 10x more).
+
+    Returns ``lhs``, ``rhs`` (``[xp xv xd]`` order) and ``project(theta) -> (x theta, rho)``.
+    """
+    import scipy.sparse as sp
+
+    per_point = np.asarray(group @ weight).ravel()
+    live = per_point > 0
+    inv = np.where(live, 1.0 / np.where(live, per_point, 1.0), 0.0)
+    w = sp.diags(weight)
+    wp = (w @ xp).tocsr()
+    wd = xd * weight[:, None]
+    gp = (group @ wp).toarray()
+    gd = np.asarray(group @ wd)
+    gpi, gdi = gp * inv[:, None], gd * inv[:, None]
+    sy = group @ (weight * target)
+    syi = sy * inv
+    a_pp = (xp.T @ wp).toarray() - gp.T @ gpi
+    a_pd = np.asarray(xp.T @ wd) - gp.T @ gdi
+    a_dd = xd.T @ wd - gd.T @ gdi
+    r_p = wp.T @ target - gp.T @ syi
+    r_d = wd.T @ target - gd.T @ syi
+    np_, nd = xp.shape[1], xd.shape[1]
+    if xv is None or xv.shape[1] == 0:
+        lhs = np.block([[a_pp, a_pd], [a_pd.T, a_dd]])
+        rhs = np.concatenate([r_p, r_d])
+
+        def project(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            tp, td = theta[:np_], theta[np_:]
+            return xp @ tp + xd @ td, (sy - gp @ tp - gd @ td) * inv
+
+        return lhs, rhs, project
+    wv = (w @ xv).tocsr()
+    gv = (group @ wv).tocsr()
+    gvi = (sp.diags(inv) @ gv).tocsr()
+    a_vv = (xv.T @ wv).toarray() - (gv.T @ gvi).toarray()
+    a_vp = (xv.T @ wp).toarray() - np.asarray(gvi.T @ gp)
+    a_vd = np.asarray(xv.T @ wd) - np.asarray(gvi.T @ gd)
+    lhs = np.block([[a_pp, a_vp.T, a_pd], [a_vp, a_vv, a_vd], [a_pd.T, a_vd.T, a_dd]])
+    rhs = np.concatenate([r_p, wv.T @ target - gv.T @ syi, r_d])
+    nv = xv.shape[1]
+
+    def project_all(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        tp, tv, td = theta[:np_], theta[np_:np_ + nv], theta[np_ + nv:np_ + nv + nd]
+        return (xp @ tp + xv @ tv + xd @ td,
+                (sy - gp @ tp - gv @ tv - gd @ td) * inv)
+
+    return lhs, rhs, project_all
 
 def _golden(func, lo: float, hi: float, steps: int) -> float:
     """Minimise a unimodal ``func`` on ``[lo, hi]`` by golden-section search."""
@@ -518,9 +1095,11 @@ def fit_multiview(obs: Observations, height: int, width: int, *, rig: Rig | None
                   fit_rig: bool | None = None, grid: tuple[int, int] = DEFAULT_GRID,
                   smoothness: float = 1e-3, kappa: float = DEFAULT_KAPPA,
                   fit_backscatter: bool = True, offset_bounds: tuple[float, float] = (0.0, 1.0),
-                  tilt_bounds: tuple[float, float] = (0.0, 30.0), iterations: int = 8
-                  ) -> MultiviewFit:
-    """Fit water attenuation, illumination, backscatter and the rig to correspondences.
+                  tilt_bounds: tuple[float, float] = (0.0, 30.0), iterations: int = 8,
+                  lighting: str = "auto", stems: Sequence[str] | None = None,
+                  fit_beam: bool = True, fit_gains: bool = True) -> MultiviewFit:
+    """Fit water attenuation, illumination, backscatter, the lights and the per-view
+    exposure gains to correspondences (module docstring).
 
     Parameters
     ----------
@@ -529,7 +1108,8 @@ def fit_multiview(obs: Observations, height: int, width: int, *, rig: Rig | None
     height, width : int
         Image size.
     rig : Rig, optional
-        Known strobes; by default a symmetric pair whose offset and tilt are fitted.
+        Known strobe positions and axes; by default a symmetric pair whose offset and tilt
+        are fitted.
     fit_rig : bool, optional
         Fit the symmetric pair's offset and tilt (default: when no ``rig`` is given). A
         given rig's offset and tilt are the starting point.
@@ -545,6 +1125,17 @@ def fit_multiview(obs: Observations, height: int, width: int, *, rig: Rig | None
         Search ranges of the strobe offset (m) and inward tilt (degrees).
     iterations : int
         IRLS / Gauss-Newton iterations of each solve.
+    lighting : {"auto", "strobes", "sun", "both"}
+        The light terms (module docstring); ``auto`` fits both and drops one whose share of
+        the light is below :data:`NEGLIGIBLE_SHARE` in every channel.
+    stems : sequence of str, optional
+        Image stems of the view numbers in ``obs.view`` (:attr:`SurfaceObserver.stems`),
+        under which the per-view terms are stored; default the numbers themselves.
+    fit_beam : bool
+        Fit the beam profile and the strobes' relative powers (else the rig's ``cos^p`` and
+        equal powers, the model of older versions).
+    fit_gains : bool
+        Fit a per-view exposure gain.
 
     Returns
     -------
@@ -557,15 +1148,19 @@ def fit_multiview(obs: Observations, height: int, width: int, *, rig: Rig | None
     """
     from threadpoolctl import threadpool_limits
 
+    if lighting not in LIGHTINGS:
+        raise ValueError(f"lighting must be one of {', '.join(LIGHTINGS)}, got {lighting!r}")
     # Many small dense solves: one BLAS thread is far faster than a pool fighting over the
     # cores with the rest of the pipeline (10x here).
     with threadpool_limits(limits=1, user_api="blas"):
         return _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa,
-                          fit_backscatter, offset_bounds, tilt_bounds, iterations)
+                          fit_backscatter, offset_bounds, tilt_bounds, iterations, lighting,
+                          stems, bool(fit_beam), bool(fit_gains))
 
 
 def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_backscatter,
-               offset_bounds, tilt_bounds, iterations) -> MultiviewFit:
+               offset_bounds, tilt_bounds, iterations, lighting, stems, fit_beam,
+               fit_gains) -> MultiviewFit:
     if not isinstance(obs, Observations):
         raise ValueError(f"obs must be Observations, got {type(obs).__name__}")
     gx, gy = (int(v) for v in grid)
@@ -574,58 +1169,144 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
     for name, value in (("smoothness", smoothness), ("kappa", kappa)):
         if not (math.isfinite(value) and value >= 0):
             raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    if len(obs):
+        # Grazing views: the normal's error is multiplied there (and the pixel's footprint
+        # smears over the surface).
+        d = np.maximum(np.linalg.norm(obs.xc, axis=1), 1e-300)
+        obs = obs.take(-np.einsum("ij,ij->i", obs.nc, obs.xc) / d >= _MIN_VIEW_COS)
     seen = np.bincount(obs.point)[obs.point] if len(obs) else np.zeros(0, np.int64)
     obs = obs.take(seen >= 2)
     n_multi = len(np.unique(obs.point))
     if n_multi < 50:
         raise ValueError(f"only {n_multi} surface points are seen in two or more images; "
                          "multiview calibration needs overlapping images with range maps")
+    if stems is not None and len(obs) and int(obs.view.max()) >= len(stems):
+        raise ValueError(f"stems names {len(stems)} views but the observations number "
+                         f"{int(obs.view.max()) + 1}")
     fit_rig = rig is None if fit_rig is None else bool(fit_rig)
     rig = rig if rig is not None else Rig.symmetric(0.3, 5.0)
     prob = _Problem(obs, height, width, (gx, gy), smoothness)
     search = prob.subset(_SEARCH_POINTS)
     quick = max(3, iterations // 2)
+    p = rig.beam_exponent
 
-    def solve(p: _Problem, light, ch: int, c: float, delta: float = 0.05) -> _ChannelFit:
-        return _solve_channel(p, p.intensity[:, ch], light, c, kappa, quick, delta)
-
-    def backscatters(p: _Problem, light) -> np.ndarray:
+    def backscatters(pr: _Problem, light, spec: _Spec) -> np.ndarray:
         out = np.zeros(3)
         if not fit_backscatter:
             return out
         for ch in range(3):
-            vals = p.obs.intensity[:, ch]
+            vals = pr.obs.intensity[:, ch]
             hi = 0.9 * float(np.percentile(vals[vals > 0], 2)) if (vals > 0).any() else 0.0
             if hi > 0:
                 # The robust scale picks the backscatter best (it ignores shadows).
-                out[ch] = _golden(lambda c, ch=ch: solve(p, light, ch, c).scale, 0.0, hi, 12)
+                out[ch] = _golden(lambda c, ch=ch: _solve_channel(
+                    pr, pr.intensity[:, ch], light, c, kappa, quick, spec=spec).scale,
+                    0.0, hi, 12)
         return out
 
-    back = backscatters(search, search.light(rig))
-    if fit_rig:
-        offset = float(np.linalg.norm(rig.positions[0]))
-        tilt = math.degrees(math.atan2(abs(rig.axes[0, 0]), rig.axes[0, 2]))
+    notes: dict = {}
+    fitted_rig = False
+    if lighting != "sun":
+        plain = _Spec(strobes=True, p=p)
+        back = backscatters(search, search.light(rig), plain)
+        if fit_rig:
+            rig = _search_rig(search, rig, back, kappa, quick, plain, offset_bounds,
+                              tilt_bounds)
+            fitted_rig = True
+    def fit_with(chosen: str):
+        spec = _Spec(strobes=chosen != "sun", ambient=chosen != "strobes",
+                     beam=fit_beam and chosen != "sun", gains=fit_gains or chosen == "sun",
+                     p=p)
+        back = backscatters(search, search.light(rig), spec)
+        fits = _fit_channels(prob, prob.light(rig), back, kappa, iterations, spec,
+                             pool=chosen != "sun")
+        return spec, back, fits
 
-        # The rig by a smooth objective (the scale is a median: piecewise flat), Huber with
-        # each channel's own threshold, so that the noisy dark channel does not dominate.
-        light0 = search.light(rig)
-        deltas = [_HUBER * solve(search, light0, ch, back[ch]).scale for ch in range(3)]
+    chosen = "both" if lighting == "auto" else lighting
+    spec, back, fits = fit_with(chosen)
+    if lighting == "auto":
+        shares = np.array([f.ambient_share for f in fits])
+        both = np.array([f.scale for f in fits])
+        if shares.min() > 1.0 - NEGLIGIBLE_SHARE:
+            notes["lighting"] = (f"auto: sunlight only; the strobes' median share of the light "
+                                 f"R/G/B {_shares(1 - shares)} below {NEGLIGIBLE_SHARE:.0%} "
+                                 "in every channel")
+            chosen, fitted_rig = "sun", False
+            spec, back, fits = fit_with(chosen)
+        else:
+            # The ambient term can take a part of the strobes' light (its per-view strength
+            # follows the altitude as they do): it stays only where it has a share and
+            # explains what the strobes alone do not (a lower disagreement across views).
+            strobes_only = fit_with("strobes")
+            alone = np.array([f.scale for f in strobes_only[2]])
+            gain = 1.0 - both / np.maximum(alone, 1e-12)
+            if shares.max() < NEGLIGIBLE_SHARE or gain.max() < NEGLIGIBLE_SHARE:
+                notes["lighting"] = (f"auto: strobes only; ambient light's median share of "
+                                     f"the light R/G/B {_shares(shares)}, disagreement "
+                                     f"across views lower by {_shares(gain)} with it "
+                                     f"(dropped where either is below {NEGLIGIBLE_SHARE:.0%} "
+                                     "in every channel)")
+                chosen = "strobes"
+                spec, back, fits = strobes_only
+            else:
+                notes["lighting"] = (f"auto: strobes and ambient light; ambient share R/G/B "
+                                     f"{_shares(shares)}, disagreement across views lower by "
+                                     f"{_shares(gain)} with it")
+    return _assemble(prob, fits, height, width, back, kappa, rig, fitted_rig, chosen, spec,
+                     stems, notes, len(obs))
 
-        def rig_loss(o: float, t: float) -> float:
-            light = search.light(Rig.symmetric(o, t, rig.beam_exponent))
-            return sum(solve(search, light, ch, back[ch], deltas[ch]).loss for ch in range(3))
 
-        # Coordinate descent, two rounds (offset and tilt trade off a little): offset to
-        # ~1 cm of a 1 m bracket, tilt to ~0.5 degree.
-        for _ in range(2):
-            offset = _golden(lambda o, t=tilt: rig_loss(o, t), *offset_bounds, 10)
-            tilt = _golden(lambda t, o=offset: rig_loss(o, t), *tilt_bounds, 8)
-        rig = Rig.symmetric(offset, tilt, rig.beam_exponent)
-        back = backscatters(search, search.light(rig))
+def _shares(values: np.ndarray) -> str:
+    return " / ".join(f"{100 * v:.1f}%" for v in values)
 
-    light = prob.light(rig)
-    fits = [_solve_channel(prob, prob.intensity[:, ch], light, back[ch], kappa, iterations)
-            for ch in range(3)]
+
+def _search_rig(search: _Problem, rig: Rig, back: np.ndarray, kappa: float, quick: int,
+                spec: _Spec, offset_bounds, tilt_bounds) -> Rig:
+    """The symmetric pair's offset and tilt by coordinate descent on the robust loss."""
+    offset = float(np.linalg.norm(rig.positions[0]))
+    tilt = math.degrees(math.atan2(abs(rig.axes[0, 0]), rig.axes[0, 2]))
+
+    def solve(light, ch: int, delta: float = 0.05) -> _ChannelFit:
+        # Huber only: Tukey's zero weights make the loss jump as the rig moves
+        return _solve_channel(search, search.intensity[:, ch], light, back[ch], kappa, quick,
+                              delta, spec, tukey=False)
+
+    # The rig by a smooth objective (the scale is a median: piecewise flat), Huber with
+    # each channel's own threshold, so that the noisy dark channel does not dominate.
+    light0 = search.light(rig)
+    deltas = [_HUBER * solve(light0, ch).scale for ch in range(3)]
+
+    def rig_loss(o: float, t: float) -> float:
+        light = search.light(Rig.symmetric(o, t, rig.beam_exponent))
+        return sum(solve(light, ch, deltas[ch]).loss for ch in range(3))
+
+    # Coordinate descent, two rounds (offset and tilt trade off a little): offset to
+    # ~1 cm of a 1 m bracket, tilt to ~0.5 degree.
+    for _ in range(2):
+        offset = _golden(lambda o, t=tilt: rig_loss(o, t), *offset_bounds, 10)
+        tilt = _golden(lambda t, o=offset: rig_loss(o, t), *tilt_bounds, 8)
+    return Rig.symmetric(offset, tilt, rig.beam_exponent)
+
+
+def _fit_channels(prob: _Problem, light, back: np.ndarray, kappa: float, iterations: int,
+                  spec: _Spec, pool: bool) -> list[_ChannelFit]:
+    """The three channels; with ``pool``, their per-view gains are pooled (exposure is
+    colour-neutral: weighted by each channel's precision) and the channels refitted with
+    the pooled gains."""
+    fits = [_solve_channel(prob, prob.intensity[:, ch], light, back[ch], kappa, iterations,
+                           spec=spec) for ch in range(3)]
+    if not (pool and spec.gains):
+        return fits
+    precision = np.array([1.0 / max(f.scale, 1e-6) ** 2 for f in fits])
+    gamma = sum(q * f.gamma for q, f in zip(precision, fits, strict=True)) / precision.sum()
+    gamma -= gamma.mean()
+    return [_solve_channel(prob, prob.intensity[:, ch], light, back[ch], kappa, iterations,
+                           spec=spec, gamma=gamma) for ch in range(3)]
+
+
+def _assemble(prob: _Problem, fits: list[_ChannelFit], height, width, back, kappa, rig,
+              fitted_rig, chosen, spec, stems, notes, n_observations) -> MultiviewFit:
+    gx, gy = prob.args[2]
     # The reflectances are known up to one scale per channel (it trades against the
     # illumination map); fix it so that the median point has reflectance 1, and keep the
     # points' mean and spread for the global grey-world balance.
@@ -636,9 +1317,32 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
         refl = np.exp(f.rho - level)
         mean[ch], std[ch] = float(refl.mean()), max(float(refl.std()), 1e-12)
     illumination = np.stack([f.alpha.reshape(gy, gx) for f in fits], axis=2)
+    ids = prob.view_ids
+    views = tuple(str(stems[i]) if stems is not None else str(int(i)) for i in ids)
+    first = np.zeros(prob.n_views, np.int64)
+    first[prob.view[::-1]] = np.arange(len(prob.view))[::-1]
+    view_up = prob.obs.up[first]
+    gain, ambient = None, None
+    if chosen == "sun":
+        # The sunlight's strength and the exposure are one factor per view and channel.
+        ambient = np.exp(np.column_stack([f.gamma for f in fits]))
+        gain = np.ones(prob.n_views)
+    else:
+        if spec.gains:
+            gain = np.exp(fits[0].gamma)
+        if spec.ambient:
+            ambient = np.column_stack([f.ambient for f in fits])
+    power, knots, profile = None, None, None
+    if spec.strobes and spec.beam:
+        power = np.exp(np.column_stack([f.log_power for f in fits]))
+        knots = BEAM_KNOTS.copy()
+        profile = np.column_stack([f.profile for f in fits])
     return MultiviewFit(height, width, np.array([f.b for f in fits]), illumination, back,
-                        float(kappa), rig, fit_rig, mean, std,
-                        np.array([f.scale for f in fits]), len(obs), prob.n_points)
+                        float(kappa), rig, fitted_rig, mean, std,
+                        np.array([f.scale for f in fits]), n_observations, prob.n_points,
+                        lighting=chosen, strobe_power=power, beam_knots=knots,
+                        beam_profile=profile, views=views, view_gain=gain, ambient=ambient,
+                        view_up=view_up, notes=notes)
 
 
 # --------------------------------------------------------------------------------------
@@ -654,13 +1358,15 @@ def _point(ranges, rays, v, u, out):
 
 @njit(cache=True, nogil=True)
 def _reflectance_kernel(image, ranges, normals, rays, log_a, b, back, kappa, positions, axes,
-                        p, min_cos, out):
+                        p, min_cos, power, knots, profile, strobes, ambient, up, direct,
+                        view_gain, out):
     """Per pixel: surface point (from ``ranges``), its unit normal (``normals``, facing the
     camera; NaN where unknown), the model's gain, the reflectance."""
     h, w, _ = image.shape
     x = np.empty(3)
     n = np.empty(3)
     weight = np.empty(positions.shape[0])
+    along = np.empty(positions.shape[0])
     reach = np.empty(positions.shape[0])
     for v in range(h):
         for u in range(w):
@@ -670,16 +1376,23 @@ def _reflectance_kernel(image, ranges, normals, rays, log_a, b, back, kappa, pos
                     out[v, u, ch] = np.nan
                 continue
             _point(ranges, rays, v, u, x)
+            cos_up = 0.0
             for k in range(3):
                 n[k] = normals[v, u, k]
+                cos_up += n[k] * up[k]
+            cos_up = min(max(cos_up, -1.0), 1.0)
+            sky = direct * max(cos_up, 0.0) + (1.0 - direct) * 0.5 * (1.0 + cos_up)
             # Geometry of each strobe once (it does not depend on the channel).
-            _strobe_light(x, n, positions, axes, p, min_cos, weight, reach)
+            _strobe_geometry(x, n, positions, axes, min_cos, weight, along, reach)
             scatter = 1.0 - math.exp(-kappa * d)
             for ch in range(3):
-                gain = 0.0
-                for s in range(positions.shape[0]):
-                    # light path: strobe to surface (reach), surface to camera (d)
-                    gain += weight[s] * math.exp(log_a[v, u, ch] - b[ch] * (reach[s] + d))
+                light = ambient[ch] * sky
+                if strobes:
+                    for s in range(positions.shape[0]):
+                        # light path: strobe to surface (reach); to the camera below (d)
+                        light += power[s, ch] * _beam(along[s], p, knots, profile[:, ch]) \
+                            * weight[s] * math.exp(-b[ch] * reach[s])
+                gain = view_gain * light * math.exp(log_a[v, u, ch] - b[ch] * d)
                 signal = image[v, u, ch] - back[ch] * scatter
                 out[v, u, ch] = signal / gain if gain > 0 else np.nan
 
@@ -731,8 +1444,14 @@ def smooth_normals(ranges: np.ndarray, rays: np.ndarray, share: float = NORMAL_S
 
 
 def reflectance_image(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
-                      fit: MultiviewFit) -> np.ndarray:
+                      fit: MultiviewFit, stem: str | None = None) -> np.ndarray:
     """Unbalanced reflectance ``(H, W, 3)`` of an image; NaN where the range is unknown.
+
+    Pixels at depth discontinuities (:func:`seacolour.rangemap.depth_edges`) take the range,
+    normal and so the lighting of their surroundings (the range map refilled there,
+    :func:`seacolour.rangemap.inpaint_ranges`): a mesh silhouette a few pixels off the
+    image's would otherwise divide a near surface's pixels by a far surface's (dim) light,
+    a white halo.
 
     Parameters
     ----------
@@ -744,6 +1463,9 @@ def reflectance_image(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
         ``(H, W, 3)`` unit camera-frame rays through the pixel centres
         (:meth:`seacolour.sfm.Camera.pixel_rays`).
     fit : MultiviewFit
+    stem : str, optional
+        The image's stem: its exposure gain, ambient light and "up" where it took part in
+        the fit (:meth:`MultiviewFit.view_terms`).
     """
     h, w = fit.height, fit.width
     for name, value, shape in (("image", image, (h, w, 3)), ("ranges", ranges, (h, w)),
@@ -753,23 +1475,42 @@ def reflectance_image(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
             raise ValueError(f"{name} must have shape {shape}, got {got}")
     out = np.empty((h, w, 3), np.float32)
     ranges = np.ascontiguousarray(ranges, dtype=np.float32)
+    ranges = np.ascontiguousarray(_without_edges(ranges, _depth_edges(ranges)),
+                                  dtype=np.float32)
     rays = np.ascontiguousarray(rays, dtype=np.float32)
+    gain, ambient, up = fit.view_terms(stem)
+    log_a = fit.log_illumination()
+    k = len(fit.rig.positions)
+    power = np.ones((k, 3)) if fit.strobe_power is None else fit.strobe_power
+    if fit.beam_knots is None:
+        knots, profile = np.zeros(0), np.zeros((0, 3))
+    else:
+        knots, profile = fit.beam_knots, fit.beam_profile
     _reflectance_kernel(np.ascontiguousarray(image, dtype=np.float32), ranges,
-                        smooth_normals(ranges, rays), rays, fit.log_illumination(),
+                        smooth_normals(ranges, rays), rays, np.ascontiguousarray(log_a),
                         fit.attenuation, fit.backscatter, float(fit.kappa), fit.rig.positions,
-                        fit.rig.axes, float(fit.rig.beam_exponent), _MIN_COS, out)
+                        fit.rig.axes, float(fit.rig.beam_exponent), _MIN_COS,
+                        np.ascontiguousarray(power, dtype=np.float64),
+                        np.ascontiguousarray(knots, dtype=np.float64),
+                        np.ascontiguousarray(profile, dtype=np.float64), fit.has_strobes,
+                        np.ascontiguousarray(ambient if fit.has_ambient else np.zeros(3),
+                                             dtype=np.float64),
+                        np.ascontiguousarray(up, dtype=np.float64), AMBIENT_DIRECT,
+                        float(gain), out)
     return out
 
 
 def correct_multiview(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
-                      fit: MultiviewFit, target_mean: float = 0.5, target_std: float = 0.16
-                      ) -> np.ndarray:
+                      fit: MultiviewFit, target_mean: float = 0.5, target_std: float = 0.16,
+                      stem: str | None = None) -> np.ndarray:
     """Reflectance balanced to the target: ``m R + n`` with ``m = target_std / std(R)`` and
     ``n = target_mean - m mean(R)`` over the survey's surface points (grey world, Eq. 13-14).
 
-    Returns float32, unclipped, NaN where the range is unknown.
+    ``stem``: the image's, for its own exposure gain and ambient light
+    (:func:`reflectance_image`). Returns float32, unclipped, NaN where the range is unknown.
     """
     mu_y, sigma_y = check_target(target_mean, target_std)
     gain = sigma_y / fit.reflectance_std
     offset = mu_y - gain * fit.reflectance_mean
-    return (reflectance_image(image, ranges, rays, fit) * gain + offset).astype(np.float32)
+    return (reflectance_image(image, ranges, rays, fit, stem) * gain + offset).astype(
+        np.float32)

@@ -51,7 +51,17 @@ from seacolour.model import MODEL_NAME, load_model, model_bytes, save_model
 from seacolour.progress import Progress
 from seacolour.scheduler import Scheduler, job_chunks
 from seacolour.selection import CandidateScore, choose_mode
-from seacolour.stats import SurveyStats, accumulate, merge, range_bin_edges
+from seacolour.stats import (
+    OutlierBounds,
+    OutlierPrior,
+    SurveyStats,
+    accumulate,
+    accumulate_prior,
+    merge,
+    merge_priors,
+    outlier_bounds,
+    range_bin_edges,
+)
 from seacolour.survey import (
     ImageOptions,
     Survey,
@@ -84,6 +94,11 @@ EXPOSURE_SOURCES = ("auto", "exif", "tracks", "off")
 MAX_SCORE_IMAGES = 60  # images corrected per candidate to score --mode auto
 MIN_IMAGES_PER_PIXEL = 100  # the per-pixel statistics' own assumption (paper: hundreds)
 _EDGE_SAMPLE = 24  # range maps read to choose the bin edges
+#: Images read for the outlier prior of robust statistics (evenly spread over the survey):
+#: its bounds need quartiles per region and range bin, not tails, and 50 images give
+#: hundreds of samples per region and bin even at 340x256 (a quarter of the 200-image
+#: statistics pass's reads).
+PRIOR_IMAGES = 50
 
 
 def _check_int(name: str, value: object, low: int) -> int:
@@ -163,8 +178,9 @@ class StatsPass:
 
 def _stats_job(items: Sequence[SurveyItem], size: tuple[int, int], edges: np.ndarray,
                grid: int, options: ImageOptions | None, strict: bool,
-               observer: Callable | None, exposure: ExposureFit | None) -> StatsPass:
-    part = StatsPass(SurveyStats.empty(size[0], size[1], edges, grid=grid))
+               observer: Callable | None, exposure: ExposureFit | None,
+               outliers: OutlierBounds | None = None) -> StatsPass:
+    part = StatsPass(SurveyStats.empty(size[0], size[1], edges, grid=grid, outliers=outliers))
     for item in items:
         gain = 1.0 if exposure is None else exposure.gain(item.stem)
         loaded = _load(item, options, size, strict, gain)
@@ -175,6 +191,44 @@ def _stats_job(items: Sequence[SurveyItem], size: tuple[int, int], edges: np.nda
         if observer is not None:
             part.observations.append(observer(item.stem, *loaded))
     return part
+
+
+def _prior_job(items: Sequence[SurveyItem], size: tuple[int, int], edges: np.ndarray,
+               options: ImageOptions | None, strict: bool, exposure: ExposureFit | None
+               ) -> OutlierPrior:
+    prior = OutlierPrior.empty(size[0], size[1], edges)
+    for item in items:
+        gain = 1.0 if exposure is None else exposure.gain(item.stem)
+        loaded = _load(item, options, size, strict, gain)
+        if not isinstance(loaded, str):  # skipped: the statistics pass reports it
+            accumulate_prior(prior, *loaded)
+    return prior
+
+
+def _merge_priors(a: OutlierPrior, b: OutlierPrior) -> OutlierPrior:
+    return merge_priors(a, b, inplace=True)  # each partial feeds one merge (_merge_passes)
+
+
+def survey_outliers(items: Sequence[SurveyItem], size: tuple[int, int], edges: np.ndarray, *,
+                    options: ImageOptions | None = None, scheduler: Scheduler | None = None,
+                    strict: bool = False, exposure: ExposureFit | None = None,
+                    prior_images: int = PRIOR_IMAGES) -> OutlierBounds | None:
+    """The outlier bounds of robust statistics, from up to ``prior_images`` of ``items``.
+
+    The first of the two mergeable passes of :mod:`seacolour.stats` (outlier prior, then
+    statistics of the accepted samples), on images evenly spread over the survey; None
+    when none of them can be read.
+    """
+    prior_images = _check_int("prior_images", prior_images, 1)
+    scheduler = Scheduler.of(scheduler)
+    pick = np.unique(np.linspace(0, len(items) - 1, min(prior_images, len(items))).round()
+                     .astype(np.int64))
+    chosen = [items[i] for i in pick]
+    jobs = [[chosen[i] for i in job] for job in job_chunks(len(chosen), least=8)]
+    prior = scheduler.reduce(_prior_job, jobs, _merge_priors,
+                             shared=(size, edges, options, bool(strict), exposure),
+                             weights=[len(job) for job in jobs], split_every=None)
+    return outlier_bounds(prior) if prior.hist_all.any() else None
 
 
 def _merge_passes(a: StatsPass, b: StatsPass) -> StatsPass:
@@ -189,7 +243,8 @@ def survey_stats(items: Sequence[SurveyItem], *, bins: int = DEFAULT_BINS,
                  scheduler: Scheduler | str | None = None, workers: int | None = None,
                  strict: bool = False, observer: Callable | None = None,
                  exposure: ExposureFit | None = None,
-                 progress: Progress | None = None) -> StatsPass:
+                 progress: Progress | None = None,
+                 reject_outliers: bool = False) -> StatsPass:
     """One streaming statistics pass over survey images (memory independent of their number).
 
     The images are cut into jobs (:func:`~seacolour.scheduler.job_chunks`); each job
@@ -222,6 +277,11 @@ def survey_stats(items: Sequence[SurveyItem], *, bins: int = DEFAULT_BINS,
         Per-image exposure factors: each image is divided by its own before it is counted.
     progress : callable, optional
         ``progress(done, total)`` in images, as jobs finish.
+    reject_outliers : bool
+        Robust statistics (:mod:`seacolour.stats`): first an outlier prior from up to
+        :data:`PRIOR_IMAGES` images (:func:`survey_outliers`), then the pass counts only
+        the pixels inside its bounds, so marine snow, fish and glints do not bias the
+        moments of grey world and the attenuation fit.
 
     Returns
     -------
@@ -251,13 +311,16 @@ def survey_stats(items: Sequence[SurveyItem], *, bins: int = DEFAULT_BINS,
                 edges = np.linspace(edges[0], edges[-1], bins + 1)
     if edges is None:
         edges = np.linspace(0.0, 1.0, bins + 1)  # unused: no image has a range map
+    outliers = (survey_outliers(items, size, edges, options=options, scheduler=scheduler,
+                                strict=strict, exposure=exposure)
+                if reject_outliers else None)
     # Jobs of >= 32 images: each merge adds two full statistics (300 MB at 1360x1024).
     jobs = [[items[i] for i in job] for job in job_chunks(len(items), least=32)]
     # A left fold: each partial holds full-size statistics (300 MB at 1360x1024), and the
     # fold keeps about one per worker alive whatever the number of images.
     result = scheduler.reduce(_stats_job, jobs, _merge_passes,
                               shared=(size, edges, grid, options, bool(strict), observer,
-                                      exposure),
+                                      exposure, outliers),
                               weights=[len(job) for job in jobs], progress=progress,
                               split_every=None)
     if result.stats.n_images == 0:
@@ -280,7 +343,8 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "auto",
                scheduler: Scheduler | str | None = None, workers: int | None = None,
                strict: bool = False, rig: str | os.PathLike | None = None,
                robust: bool = False, exposure: str = "auto", overwrite: bool = False,
-               progress: Progress | None = None) -> Path:
+               progress: Progress | None = None, reject_outliers: bool = True,
+               lighting: str = "auto") -> Path:
     """Fit a survey's correction model and write it (the ``fit`` stage).
 
     Parameters
@@ -337,6 +401,19 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "auto",
         Replace an existing model file.
     progress : callable, optional
         ``progress(done, total)`` per image.
+    reject_outliers : bool
+        Robust statistics for the paper's modes (default): marine snow, fish and glints
+        (pixels more than 3 robust standard deviations above their image region's log
+        intensity, over all ranges and at their range) are left out of the moments
+        (:mod:`seacolour.stats`), at the cost of one extra read of up to
+        :data:`PRIOR_IMAGES` images. Measured (``benchmarks/bench_outliers.py``, 200
+        images): with synthetic snow touching 2.9% of the pixels the attenuation mode's index
+        went from 0.105 to 0.064 (0.061 without snow), and on the clean survey every
+        paper mode's index moved by at most 1.2%. False: the paper's plain moments.
+    lighting : {"auto", "strobes", "sun", "both"}
+        Mode ``multiview``: the light terms (:func:`seacolour.multiview.fit_multiview`):
+        camera strobes, ambient sunlight, both, or ``auto`` (both, dropping a term whose
+        share of the light is negligible; the reason is kept in the model).
 
     Returns
     -------
@@ -347,15 +424,21 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "auto",
                         target_std=target_std, bins=bins, grid=grid, sample=sample, seed=seed,
                         options=options, scheduler=scheduler, workers=workers,
                         strict=strict, overwrite=overwrite, progress=progress, rig=rig,
-                        robust=robust, exposure=exposure)
+                        robust=robust, exposure=exposure, reject_outliers=reject_outliers,
+                        lighting=lighting)
     return path
 
 
 def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed, options,
          scheduler, workers, strict, overwrite, progress, rig=None, robust=False,
-         exposure="auto") -> tuple[CorrectionParams, Path]:
+         exposure="auto", reject_outliers=True, lighting="auto"
+         ) -> tuple[CorrectionParams, Path]:
     if mode not in FIT_MODES:
         raise ValueError(f"mode must be one of {', '.join(FIT_MODES)}, got {mode!r}")
+    from seacolour.multiview import LIGHTINGS
+
+    if lighting not in LIGHTINGS:
+        raise ValueError(f"lighting must be one of {', '.join(LIGHTINGS)}, got {lighting!r}")
     if exposure not in EXPOSURE_SOURCES:
         raise ValueError(f"exposure must be one of {', '.join(EXPOSURE_SOURCES)}, "
                          f"got {exposure!r}")
@@ -383,7 +466,7 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
     rig = _rig(rig)
     gathered = survey_stats(items, bins=bins, grid=grid, options=options, scheduler=scheduler,
                             strict=strict, observer=observer, exposure=gains,
-                            progress=progress)
+                            progress=progress, reject_outliers=bool(reject_outliers))
     _warn_skipped(gathered.skipped, "fit")
     stats = gathered.stats
     if mode in RANGE_MODES and not stats.bin_count.any():
@@ -403,7 +486,8 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
 
         try:
             multiview = fit_multiview(Observations.concat(gathered.observations),
-                                      stats.height, stats.width, rig=rig)
+                                      stats.height, stats.width, rig=rig, lighting=lighting,
+                                      stems=observer.stems)
         except ValueError as exc:
             if mode != "auto":
                 raise SurveyError(f"{found.root}: {exc}") from None
@@ -413,7 +497,8 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
     description = {"root": str(found.root.resolve()), "images": len(found.items),
                    "images_used": stats.n_images, "sample_seed": seed if sample else None,
                    "range_units": units, "skipped": gathered.skipped,
-                   "assumptions": _assumptions(stats, gains, mode)}
+                   "assumptions": _assumptions(stats, gains, mode),
+                   "outliers": _outlier_record(stats)}
     for warning in description["assumptions"]:
         log.warning("fit: %s", warning)
     base = "attenuation" if mode == "auto" and fit is not None else (
@@ -425,6 +510,17 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
         params = _select_mode(found, params, tracks, not_applicable, options, size,
                               scheduler, strict, seed, progress)
     return params, save_model(path, params)
+
+
+def _outlier_record(stats: SurveyStats) -> dict:
+    """What the robust statistics left out, for the model's survey description."""
+    if stats.outliers is None:
+        return {"rejected": False}
+    pixels = int(stats.global_count.max()) + stats.n_rejected
+    samples = int(stats.bin_count.sum()) + stats.n_rejected_binned
+    return {"rejected": True, "k": stats.outliers.k,
+            "rejected_fraction": stats.n_rejected / max(pixels, 1),
+            "rejected_binned_fraction": stats.n_rejected_binned / max(samples, 1)}
 
 
 def _without_suspect_ranges(items: list[SurveyItem], summary: dict | None
@@ -583,6 +679,13 @@ def _assumptions(stats: SurveyStats, exposure: ExposureFit | None, mode: str) ->
         out.append(f"brightness falls with range only as d^-{exposure.range_power:.1f} "
                    "(camera-mounted strobes give d^-2 or steeper): no strobes? the multiview "
                    "model's strobe lighting then does not apply")
+    if exposure is not None and exposure.held_by_camera:
+        out.append(f"the frames' brightness falls with their range only as "
+                   f"d^-{exposure.frame_power:.1f}, where the same points seen from different "
+                   f"ranges fall as d^-{exposure.range_power:.1f}: unrecorded auto-exposure? "
+                   "each frame's gain takes its whole change of brightness with altitude, "
+                   "which the images cannot tell from the water's attenuation (record the "
+                   "exposure in EXIF, or fix it, for the range modes' sake)")
     if exposure is not None and exposure.spread > 1.2:
         out.append(f"exposure varies {exposure.spread:.2f}x between frames "
                    f"(from {exposure.source}); every frame is normalised by its own")
@@ -682,7 +785,7 @@ def _score_job(job: tuple, tracks: Tracks, candidates: dict[str, CorrectionParam
     kept = {}
     for name, params in candidates.items():
         corrected = correct_image(image, ranges, params, rays=rays.get(camera),
-                                  gain=params.gain(item.stem))
+                                  gain=params.gain(item.stem), stem=item.stem)
         values[name] = sample_box(corrected, uv)[0][inside]
         kept[name] = structure_kept(image, corrected)
     return tracks.point[obs[inside]], values, kept
@@ -857,7 +960,7 @@ def _correct_job(job: tuple, params: CorrectionParams, size: tuple[int, int], fm
     if isinstance(loaded, str):
         return loaded
     corrected = correct_image(*loaded, params, rays=rays.get(camera),
-                              gain=params.gain(item.stem))
+                              gain=params.gain(item.stem), stem=item.stem)
     write_image(target, corrected, fmt, encoding=encoding,
                 metadata=item.image if fmt in ("jpg8", "png16") else None)
     return None
@@ -972,7 +1075,8 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
                scheduler: Scheduler | str | None = None, workers: int | None = None,
                strict: bool = False, rig: str | os.PathLike | None = None,
                robust: bool = False, exposure: str = "auto", overwrite: bool = False,
-               progress: Callable[[str], Progress] | None = None) -> RunResult:
+               progress: Callable[[str], Progress] | None = None,
+               reject_outliers: bool = True, lighting: str = "auto") -> RunResult:
     """Fit, correct, evaluate and report on a survey in one go (the ``run`` stage).
 
     Writes ``OUT/model.npz``, the corrected images in ``OUT/images/`` and, when the survey has
@@ -1009,7 +1113,8 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
                               grid=grid, sample=sample, seed=seed, options=options,
                               scheduler=scheduler, workers=workers, strict=strict,
                               overwrite=True, progress=bar("fit"), rig=rig, robust=robust,
-                              exposure=exposure)
+                              exposure=exposure, reject_outliers=reject_outliers,
+                              lighting=lighting)
     chosen = params.mode if mode == "auto" else mode
     # --compare: the paper's three modes beside the run's own
     modes = [m for m in MODES if m == chosen or (compare and m in PAPER_MODES)]

@@ -1,0 +1,48 @@
+"""Ranges in model units: the paper's attenuation mode does not depend on the range unit."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from seacolour.model import load_model
+from seacolour.pipeline import correct_survey, fit_survey
+from seacolour.survey import discover_survey, read_image, read_range, write_range
+
+
+@pytest.mark.parametrize("k", [4.7, 0.05])
+def test_ranges_in_model_units_give_the_same_images(sim_survey_eq7, tmp_path, k):
+    """All ranges x k (an SfM model's unit): through fit_survey, the same corrected images.
+
+    The fit's defaults (the upper bound on b, the least spread of range) are ratios to the
+    survey's mean range, and the range-map filling (depth edges, holes) is relative too, so
+    b scales by 1/k and nothing else changes (with k = 0.05, b in 1/unit is well above
+    the 5/m that bounded it in metres).
+    """
+    source = sim_survey_eq7.survey
+    scaled = tmp_path / "units"
+    shutil.copytree(source, scaled, ignore=shutil.ignore_patterns("ranges", "seacolour"))
+    for item in discover_survey(source).items:
+        write_range(scaled / "ranges" / item.range.name, read_range(item.range) * np.float32(k))
+    outputs = {}
+    fits = {}
+    for name, root in (("metres", source), ("units", scaled)):
+        model = fit_survey(root, mode="attenuation", out=tmp_path / f"{name}.npz")
+        fits[name] = load_model(model).fit
+        correct_survey(root, model, tmp_path / name)
+        outputs[name] = np.stack([read_image(p) for p in sorted((tmp_path / name).iterdir())
+                                  if p.suffix == ".png"])
+    metres, units = fits["metres"], fits["units"]
+    assert metres.fitted.mean() > 0.9 and units.options["share"] == "image"
+    np.testing.assert_allclose(units.edges, metres.edges * k, rtol=1e-5)
+    np.testing.assert_allclose(units.b, metres.b / k, rtol=2e-3)
+    np.testing.assert_allclose(units.options["b_bounds"][1], metres.options["b_bounds"][1] / k,
+                               rtol=1e-5)
+    for name in ("a_star", "c", "sigma_r"):
+        np.testing.assert_allclose(getattr(units, name), getattr(metres, name), rtol=2e-3,
+                                   atol=1e-5)
+    assert len(outputs["metres"]) == len(discover_survey(source).items)
+    # 16-bit outputs: equal to a few steps of 1/65535.
+    assert np.abs(outputs["units"] - outputs["metres"]).max() < 2e-4
