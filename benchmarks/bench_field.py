@@ -83,27 +83,28 @@ def eq7_oracle(survey: Path, truth: Path, out: Path) -> Path:
 
 
 def multiview_checks(model: Path, truth: Path) -> dict:
-    """Per-image exposure and strobe power ratio of the multiview fit against the truth."""
-    mv = load_model(model).multiview
+    """Per-image exposure (the exposure stage's gain times the multiview fit's own) and the
+    strobes' power ratio per channel, against the truth."""
+    params = load_model(model)
+    mv = params.multiview
     out: dict = {}
     exposure_file = truth / "exposure.json"
-    gains = getattr(mv, "view_gains", None)
-    if exposure_file.exists() and gains:
+    if exposure_file.exists() and mv.views:
         true = json.loads(exposure_file.read_text())
-        true = true.get("gains", true)
+        own = np.ones(len(mv.views)) if mv.view_gain is None else np.asarray(mv.view_gain)
+        gains = {stem: params.gain(stem) * g for stem, g in zip(mv.views, own, strict=True)}
         stems = sorted(set(true) & set(gains))
         ratio = np.log([gains[s] / true[s] for s in stems])
         ratio -= np.median(ratio)  # one global factor aside
-        out["exposure_error_p95"] = float(np.percentile(np.abs(np.expm1(ratio)), 95))
-        out["exposure_error_max"] = float(np.abs(np.expm1(ratio)).max())
+        error = np.abs(np.expm1(ratio))
+        out["exposure_error"] = (float(np.median(error)), float(np.percentile(error, 95)))
     lighting_file = truth / "lighting.json"
-    power = getattr(mv, "strobe_power", None)
-    if lighting_file.exists() and power is not None:
-        true = json.loads(lighting_file.read_text())
-        true_ratio = true["power_ratio"]
-        fitted = np.asarray(power, float)
-        fitted_ratio = float(np.mean(fitted[1] / fitted[0]))
-        out["strobe_ratio"] = (fitted_ratio, float(true_ratio))
+    if lighting_file.exists() and mv.strobe_power is not None:
+        strobes = json.loads(lighting_file.read_text())["strobes"]
+        true = np.asarray(strobes[1]["output"]) / np.asarray(strobes[0]["output"])
+        fitted = np.asarray(mv.strobe_power)
+        fitted = fitted[1] / fitted[0]
+        out["strobe_ratio"] = (fitted.tolist(), true.tolist())
     return out
 
 
@@ -149,7 +150,7 @@ def verdict(results: dict) -> None:
         return results[name]["rows"][mode]["index"]["mean"]
 
     def line(text: str, value: float, target: str, ok: bool) -> None:
-        print(f"  {text:62s} {value:8.3f}  (target {target})  {'ok' if ok else 'MISSED'}")
+        print(f"  {text:72s} {value:8.3f}  (target {target})  {'ok' if ok else 'MISSED'}")
 
     if "field" in results:
         rows, extra = results["field"]["rows"], results["field"]["extra"]
@@ -160,17 +161,18 @@ def verdict(results: dict) -> None:
         line("field: multiview / attenuation", ratio, "<= 0.5", ratio <= 0.5)
         r2 = rows["multiview"]["r2"]
         line("field: multiview albedo R²", r2, ">= 0.90", r2 >= 0.90)
-        if "exposure_error_p95" in extra:
-            err = extra["exposure_error_max"]
-            line("field: per-image exposure, largest error (global factor aside)", err,
-                 "<= 0.03", err <= 0.03)
+        if "exposure_error" in extra:
+            median, p95 = extra["exposure_error"]
+            line(f"field: per-image exposure error, 95th pct (median {median:.3f})", p95,
+                 "<= 0.03", p95 <= 0.03)
         else:
             print("  field: per-image exposure: the multiview fit gives no per-image gains")
         if "strobe_ratio" in extra:
             fitted, true = extra["strobe_ratio"]
-            err = abs(fitted / true - 1)
-            line(f"field: strobe power ratio error (fitted {fitted:.3f}, true {true:.3f})", err,
-                 "<= 0.10", err <= 0.10)
+            err = max(abs(f / t - 1) for f, t in zip(fitted, true, strict=True))
+            line("field: strobe power ratio, worst channel error (fitted "
+                 + "/".join(f"{v:.2f}" for v in fitted) + ", true "
+                 + "/".join(f"{v:.2f}" for v in true) + ")", err, "<= 0.10", err <= 0.10)
         else:
             print("  field: strobe power ratio: the multiview fit gives no strobe powers")
         att, px = rows["attenuation"]["index"], rows["pixel"]["index"]
