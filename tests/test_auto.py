@@ -194,3 +194,16 @@ def test_an_unrecorded_auto_exposure_that_hides_the_altitude_is_said(sim_survey,
             assert abs(exposure.frame_power) < 0.5
     assert "auto-exposure" not in notes["fixed"]
     assert "unrecorded auto-exposure?" in notes["auto"]
+
+
+def test_multiview_fits_sunlight_only_where_brightness_does_not_fall_as_strobes_give(
+        sim_survey_eq7, tmp_path):
+    """Eq. 7 has no strobes: the exposure fit's fall-off is shallower than d^-1.75, so
+    ``--lighting auto`` fits the sun term alone and the model says why."""
+    from seacolour.exposure import STROBE_POWER
+
+    path = fit_survey(sim_survey_eq7.survey, mode="multiview", out=tmp_path / "m.npz")
+    model = load_model(path)
+    assert model.exposure.range_power < STROBE_POWER
+    assert model.multiview.lighting == "sun"
+    assert "sun only, brightness falls with range as d^-" in model.multiview.notes["lighting"]

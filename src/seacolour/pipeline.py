@@ -484,10 +484,22 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
     if observer is not None:
         from seacolour.multiview import Observations, fit_multiview
 
+        # The exposure fit measured how brightness falls with range: shallower than any
+        # camera-mounted strobe gives, there are no strobes to fit (on a real sunlit set the
+        # strobe term then took the sunlight's pattern as a bright polygon of the mesh).
+        no_strobes = (lighting == "auto" and rig is None and gains is not None
+                      and gains.range_constrained and gains.range_power < STROBE_POWER)
         try:
             multiview = fit_multiview(Observations.concat(gathered.observations),
-                                      stats.height, stats.width, rig=rig, lighting=lighting,
+                                      stats.height, stats.width, rig=rig,
+                                      lighting="sun" if no_strobes else lighting,
                                       stems=observer.stems)
+            if no_strobes:
+                multiview = dataclasses.replace(multiview, notes={
+                    **multiview.notes, "lighting": (
+                        f"auto: sun only, brightness falls with range as "
+                        f"d^-{gains.range_power:.1f} (camera-mounted strobes give d^-2 or "
+                        "steeper)")})
         except ValueError as exc:
             if mode != "auto":
                 raise SurveyError(f"{found.root}: {exc}") from None
@@ -677,8 +689,8 @@ def _assumptions(stats: SurveyStats, exposure: ExposureFit | None, mode: str) ->
             and exposure.range_constrained and exposure.range_power < STROBE_POWER \
             and mode in ("auto", "multiview"):
         out.append(f"brightness falls with range only as d^-{exposure.range_power:.1f} "
-                   "(camera-mounted strobes give d^-2 or steeper): no strobes? the multiview "
-                   "model's strobe lighting then does not apply")
+                   "(camera-mounted strobes give d^-2 or steeper): no strobes? multiview then "
+                   "fits sunlight only (--lighting auto)")
     if exposure is not None and exposure.held_by_camera:
         out.append(f"the frames' brightness falls with their range only as "
                    f"d^-{exposure.frame_power:.1f}, where the same points seen from different "
