@@ -71,3 +71,23 @@ def survey_with_a_wrong_range_map(sim_survey, tmp_path, monkeypatch):
 
     monkeypatch.setattr(MeshRanges, "range_map_by", perturbed)
     return root
+
+
+@pytest.fixture
+def tilted_plane():
+    """A 64x48 view of the plane n·X = -2.2 (it faces the camera), n = (0.2, -0.1, -1)
+    normalised, through pinhole rays of focal 60 px: ``h, w, rays, normal, ranges,
+    points`` and a random ``(4, 5, 3)`` log-illumination ``grid`` (seed 3)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    h, w = 48, 64
+    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = np.dstack([(jj - w / 2) / 60.0, (ii - h / 2) / 60.0, np.ones((h, w))])
+    rays /= np.linalg.norm(rays, axis=2, keepdims=True)
+    normal = np.array([0.2, -0.1, -1.0]) / np.linalg.norm([0.2, -0.1, -1.0])
+    ranges = -2.2 / (rays @ normal)
+    return SimpleNamespace(h=h, w=w, rays=rays, normal=normal, ranges=ranges,
+                           points=rays * ranges[..., None],
+                           grid=np.random.default_rng(3).normal(0, 0.2, (4, 5, 3)))

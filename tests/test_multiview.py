@@ -213,7 +213,7 @@ def test_a_given_rig_through_the_cli_and_what_inspect_and_plots_show(sim_survey,
         assert text in shown.output
     bad = runner.invoke(app, ["-q", "fit", str(sim_survey.survey), "--mode", "multiview",
                               "--lighting", "moon", "--out", str(tmp_path / "x.npz")])
-    assert bad.exit_code != 0 and "lighting must be one of" in bad.output
+    assert bad.exit_code == 2 and "'moon' is not one of" in bad.output
     png = plot_illumination(path, tmp_path / "ill.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="no multiview calibration"):
@@ -221,18 +221,12 @@ def test_a_given_rig_through_the_cli_and_what_inspect_and_plots_show(sim_survey,
                           tmp_path / "p.png")
 
 
-def test_reflectance_image_inverts_the_model_on_a_tilted_plane(true_rig):
+def test_reflectance_image_inverts_the_model_on_a_tilted_plane(true_rig, tilted_plane):
     from seacolour.multiview import MultiviewFit, reflectance_image
 
-    h, w = 48, 64
-    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    rays = np.dstack([(jj - w / 2) / 60.0, (ii - h / 2) / 60.0, np.ones((h, w))])
-    rays /= np.linalg.norm(rays, axis=2, keepdims=True)
-    normal = np.array([0.2, -0.1, -1.0]) / np.linalg.norm([0.2, -0.1, -1.0])
-    # the plane n·X = -2.2 (it faces the camera)
-    ranges = -2.2 / (rays @ normal)
-    points = rays * ranges[..., None]
-    grid = np.random.default_rng(3).normal(0, 0.2, (4, 5, 3))
+    p = tilted_plane
+    h, w, rays, normal, ranges, points, grid = (p.h, p.w, p.rays, p.normal, p.ranges,
+                                                p.points, p.grid)
     fit = MultiviewFit(h, w, TRUE_B, grid, TRUE_BACK, KAPPA, true_rig, False,
                        np.ones(3), np.ones(3), np.zeros(3), 1, 1)
     wk, rk = _light(points.reshape(-1, 3), np.tile(normal, (h * w, 1)), true_rig)

@@ -180,18 +180,13 @@ def test_lighting_is_checked(rig):
         fit_multiview(obs, H, W, lighting="moon")
 
 
-def test_a_model_saved_before_beam_profiles_loads_and_corrects_as_before(rig):
+def test_a_model_saved_before_beam_profiles_loads_and_corrects_as_before(rig, tilted_plane):
     """A header without lighting, powers, beam or per-view terms: the cos^p model."""
     from seacolour.multiview import MultiviewFit, reflectance_image
 
-    h, w = 48, 64
-    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    rays = np.dstack([(jj - w / 2) / 60.0, (ii - h / 2) / 60.0, np.ones((h, w))])
-    rays /= np.linalg.norm(rays, axis=2, keepdims=True)
-    normal = np.array([0.2, -0.1, -1.0]) / np.linalg.norm([0.2, -0.1, -1.0])
-    ranges = -2.2 / (rays @ normal)
-    points = rays * ranges[..., None]
-    grid = np.random.default_rng(3).normal(0, 0.2, (4, 5, 3))
+    p = tilted_plane
+    h, w, rays, normal, ranges, points, grid = (p.h, p.w, p.rays, p.normal, p.ranges,
+                                                p.points, p.grid)
     old = {"attenuation": TRUE_B.tolist(), "backscatter": TRUE_BACK.tolist(), "kappa": KAPPA,
            "rig": rig.to_dict(), "rig_fitted": False, "reflectance_mean": [1.0] * 3,
            "reflectance_std": [1.0] * 3, "residual": [0.0] * 3, "observations": 1,

@@ -7,6 +7,7 @@ on stderr with a non-zero exit code, never as a traceback.
 
 from __future__ import annotations
 
+import enum
 import functools
 import json
 import logging
@@ -20,6 +21,7 @@ from typing import Annotated, Any, TypeVar
 import typer
 
 from seacolour import __version__
+from seacolour.multiview import LIGHTINGS
 
 log = logging.getLogger("seacolour")
 
@@ -549,7 +551,9 @@ Format = Annotated[str, typer.Option(
     "--format", help="auto (the input's container: JPEG in, JPEG out; TIFF -> 16-bit TIFF; "
                      "PNG -> 16-bit PNG), png16, tif16 or jpg8.")]
 Overwrite = Annotated[bool, typer.Option(help="Replace existing outputs.")]
-Lighting = Annotated[str, typer.Option(
+# An enum, so that a bad value is a usage error (exit code 2) listed in --help.
+LightingChoice = enum.Enum("LightingChoice", {v: v for v in LIGHTINGS}, type=str)
+Lighting = Annotated[LightingChoice, typer.Option(
     help="Mode multiview: the light in the images: strobes (camera strobes), sun (ambient "
          "sunlight, no strobes), both, or auto (fit both and drop a term whose share of the "
          "light is negligible; the reason is recorded in the model).")]
@@ -563,7 +567,7 @@ def fit(
     robust: Robust = False,
     reject_outliers: RejectOutliers = True,
     rig: RigOpt = None,
-    lighting: Lighting = "auto",
+    lighting: Lighting = LightingChoice.auto,
     out: Annotated[Path | None, typer.Option(help="Model file (default: "
                                              "SURVEY/seacolour/model.npz).")] = None,
     target_mean: TargetMean = None,
@@ -590,7 +594,7 @@ def fit(
                           seed=seed, options=image_options(bit_depth, bayer, srgb),
                           scheduler=scheduler, workers=workers, strict=strict, rig=rig,
                           robust=robust, exposure=exposure, overwrite=overwrite,
-                          progress=bar, reject_outliers=reject_outliers, lighting=lighting)
+                          progress=bar, reject_outliers=reject_outliers, lighting=lighting.value)
     log.info("model written to %s (inspect it with `seacolour inspect %s`)", path, path)
 
 
@@ -636,7 +640,7 @@ def run(
     robust: Robust = False,
     reject_outliers: RejectOutliers = True,
     rig: RigOpt = None,
-    lighting: Lighting = "auto",
+    lighting: Lighting = LightingChoice.auto,
     compare: Annotated[bool, typer.Option(help="Also correct with the other modes (into "
                                           "OUT/compare/) and compare all in the metrics.")
                        ] = False,
@@ -674,7 +678,7 @@ def run(
                             options=image_options(bit_depth, bayer, srgb),
                             scheduler=scheduler, workers=workers, strict=strict, rig=rig,
                             robust=robust, overwrite=overwrite, progress=stage,
-                            reject_outliers=reject_outliers, lighting=lighting)
+                            reject_outliers=reject_outliers, lighting=lighting.value)
     if result.metrics:
         _print_metrics(result.metrics)
     typer.echo(f"corrected images: {result.images}")
