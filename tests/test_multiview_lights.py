@@ -213,7 +213,7 @@ def test_a_model_saved_before_beam_profiles_loads_and_corrects_as_before(rig, ti
 
 def test_no_halo_where_the_mesh_silhouette_is_off(rig, monkeypatch):
     """A boulder 0.6 m proud of a plane; the range map's silhouette 2 px off the image's."""
-    import seacolour.multiview as mv
+    from seacolour import rangemap
     from seacolour.multiview import MultiviewFit, reflectance_image
 
     h, w = 60, 80
@@ -236,7 +236,7 @@ def test_no_halo_where_the_mesh_silhouette_is_off(rig, monkeypatch):
     band = np.zeros((h, w), bool)
     band[20:40, 29:33] = band[20:40, 49:53] = True  # where the silhouettes disagree
     fixed = reflectance_image(image, mesh, rays.astype(np.float32), fit)
-    monkeypatch.setattr(mv, "_depth_edges", lambda r: np.zeros(r.shape, bool))
+    monkeypatch.setattr(rangemap, "depth_edges", lambda r: np.zeros(r.shape, bool))
     naive = reflectance_image(image, mesh, rays.astype(np.float32), fit)
     err_naive = np.abs(naive[band] / 0.3 - 1).max()
     err_fixed = np.abs(fixed[band] / 0.3 - 1).max()

@@ -43,7 +43,7 @@ from seacolour.fit import (
     upsample_fit,
 )
 from seacolour.multiview import MultiviewFit, correct_multiview
-from seacolour.rangemap import depth_edges, inpaint_ranges, known_ranges
+from seacolour.rangemap import known_ranges, refill_ranges
 from seacolour.stats import SurveyStats, check_ranges, global_moments, pixel_moments
 
 __all__ = ["MODES", "PAPER_MODES", "CorrectionParams", "correct_image", "correction_params"]
@@ -412,15 +412,10 @@ def fill_ranges(ranges: np.ndarray) -> np.ndarray | None:
     numpy.ndarray or None
         ``(H, W)`` float32 ranges, all known; None if the map has no known range.
     """
-    known = known_ranges(ranges)
-    if not known.any():
+    if not known_ranges(ranges).any():
         return None
-    edges = depth_edges(ranges)
-    if known.all() and not edges.any():
-        return np.ascontiguousarray(ranges, dtype=np.float32)
-    # A map that is all edge (a very rough scene) keeps its ranges rather than none.
-    unknown = edges if (known & ~edges).any() else None
-    return inpaint_ranges(np.asarray(ranges, dtype=np.float32), unknown=unknown)
+    return np.ascontiguousarray(refill_ranges(np.asarray(ranges, dtype=np.float32)),
+                                dtype=np.float32)
 
 
 _DUMMY_RANGES = np.full((1, 1), np.nan, dtype=np.float32)

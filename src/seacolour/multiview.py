@@ -82,6 +82,7 @@ import numpy as np
 from numba import njit
 
 from seacolour.fit import check_target
+from seacolour.rangemap import depth_edges, refill_ranges
 from seacolour.sfm.model import View
 
 __all__ = [
@@ -445,7 +446,7 @@ class SurfaceObserver:
         x = self.points[index]
         dist = np.linalg.norm(x - view.centre, axis=1)
         clean = _clean_footprint(ranges, uv, dist, self.tolerance)
-        edges = _depth_edges(ranges)
+        edges = depth_edges(ranges)
         h, w = ranges.shape
         col = np.clip(np.floor(uv[:, 0]).astype(np.int64), 0, w - 1)
         row = np.clip(np.floor(uv[:, 1]).astype(np.int64), 0, h - 1)
@@ -455,7 +456,7 @@ class SurfaceObserver:
         nc = self.normals[index] @ view.rotation.T
         nc[np.einsum("ij,ij->i", nc, xc) > 0] *= -1.0  # face the camera
         if (view.camera.height, view.camera.width) == ranges.shape:
-            rendered = smooth_normals(_without_edges(ranges, edges),
+            rendered = smooth_normals(refill_ranges(ranges, edges=edges, keep_unknown=True),
                                       view.camera.pixel_rays().astype(np.float32))[row, col]
             known = np.isfinite(rendered).all(axis=1)
             nc[known] = rendered[known]
@@ -473,25 +474,6 @@ def survey_up(views: Sequence[View]) -> np.ndarray:
     mean = -axes.sum(axis=0)
     norm = float(np.linalg.norm(mean))
     return mean / norm if norm > 0 else np.array([0.0, 0.0, 1.0])
-
-
-def _depth_edges(ranges: np.ndarray) -> np.ndarray:
-    from seacolour.rangemap import depth_edges
-
-    return depth_edges(ranges)
-
-
-def _without_edges(ranges: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """The range map with the pixels at depth edges refilled from their surroundings
-    (unknown ranges stay unknown)."""
-    from seacolour.rangemap import inpaint_ranges
-
-    if not edges.any():
-        return ranges
-    filled = inpaint_ranges(ranges, unknown=edges)
-    with np.errstate(invalid="ignore"):
-        filled[~(np.isfinite(ranges) & (ranges > 0))] = np.nan
-    return filled
 
 
 # --------------------------------------------------------------------------------------
@@ -1475,8 +1457,7 @@ def reflectance_image(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
             raise ValueError(f"{name} must have shape {shape}, got {got}")
     out = np.empty((h, w, 3), np.float32)
     ranges = np.ascontiguousarray(ranges, dtype=np.float32)
-    ranges = np.ascontiguousarray(_without_edges(ranges, _depth_edges(ranges)),
-                                  dtype=np.float32)
+    ranges = np.ascontiguousarray(refill_ranges(ranges, keep_unknown=True), dtype=np.float32)
     rays = np.ascontiguousarray(rays, dtype=np.float32)
     gain, ambient, up = fit.view_terms(stem)
     log_a = fit.log_illumination()

@@ -12,6 +12,9 @@ the pixel, a hole in the reconstruction) are NaN, zero or negative.
 * :func:`inpaint_ranges` fills unknown ranges smoothly from their known neighbours, so a
   range-dependent correction can go on across a hole instead of switching to another
   model there (which leaves a visible step at the hole's border).
+* :func:`refill_ranges` is the range map a correction (or a fit's normals) uses: depth-edge
+  pixels refilled from their surroundings and, unless asked to keep them, unknown ranges
+  filled too.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["depth_edges", "inpaint_ranges", "known_ranges"]
+__all__ = ["depth_edges", "inpaint_ranges", "known_ranges", "refill_ranges"]
 
 #: Relaxation sweeps after the push-pull fill (see inpaint_ranges).
 _RELAX_SWEEPS = 8
@@ -225,4 +228,54 @@ def inpaint_ranges(range_map: np.ndarray, *, unknown: np.ndarray | None = None) 
         smooth = cv2.blur(field, (3, 3), borderType=cv2.BORDER_REFLECT)
         np.copyto(field, smooth, where=inside)
     out[box][inside] = field[inside]
+    return out
+
+
+def refill_ranges(range_map: np.ndarray, *, edges: np.ndarray | None = None,
+                  keep_unknown: bool = False) -> np.ndarray:
+    """The range map a range-dependent correction uses: depth edges refilled, holes filled.
+
+    Pixels near a depth discontinuity (:func:`depth_edges`) take the range of their
+    surroundings (:func:`inpaint_ranges`): a range map from an imperfect mesh puts the near
+    surface's range on pixels of the far one (and vice versa) along a silhouette, which
+    Eq. 18-20 (or the multiview model) turns into a bright or dark halo. Unknown ranges are
+    filled as well unless ``keep_unknown``; a map that is all edge (a very rough scene)
+    keeps its ranges rather than none.
+
+    Parameters
+    ----------
+    range_map : numpy.ndarray
+        ``(height, width)`` ranges; NaN, infinite, zero or negative values are unknown.
+    edges : numpy.ndarray, optional
+        ``(height, width)`` bool mask of the depth edges, if already computed
+        (default: :func:`depth_edges` of ``range_map``).
+    keep_unknown : bool
+        Leave unknown ranges unknown (NaN) instead of filling them.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(height, width)`` ranges in ``range_map``'s float type (``range_map`` itself when
+        nothing needs refilling).
+
+    Examples
+    --------
+    >>> r = np.ones((8, 8), np.float32)
+    >>> r[:, 4:] = 3.0
+    >>> r[0, 0] = np.nan
+    >>> out = refill_ranges(r)
+    >>> bool(np.isfinite(out).all()), float(out[7, 0]), float(out[7, 7])
+    (True, 1.0, 3.0)
+    >>> bool(np.isnan(refill_ranges(r, keep_unknown=True)[0, 0]))
+    True
+    """
+    r = _check_map(range_map)
+    if edges is None:
+        edges = depth_edges(r)
+    known = known_ranges(r)
+    if not edges.any() and (keep_unknown or known.all()):
+        return r
+    out = inpaint_ranges(r, unknown=edges if (known & ~edges).any() else None)
+    if keep_unknown:
+        out[~known] = np.nan
     return out
