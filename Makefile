@@ -23,13 +23,17 @@ demo: $(VENV)/.installed
 	$(BIN)/seacolour run $(DEMO) --out $(DEMO)/seacolour/run --compare --truth $(DEMO)-truth \
 		--overwrite
 
+# One pytest worker per core, a test file per worker at a time (its module fixtures are
+# built once).
+PYTEST := $(BIN)/python -m pytest -q -n logical --dist loadfile
+
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -q
+	$(PYTEST)
 
 test-fast: $(VENV)/.installed-test
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(PYTEST) -m "not slow"
 
 lint: $(VENV)/.installed-test
 	$(BIN)/ruff check src tests benchmarks

@@ -552,8 +552,7 @@ def simulate_values(root, model):
             refused(["simulate", new, "--size", "abc"],
                     "--size must look like WIDTHxHEIGHT (e.g. 340x256), got 'abc'"),
             refused(["simulate", new, "--size", "64x48x3"], "--size must look like"),
-            refused(["simulate", new, "--preset", "magic", *small],
-                    "preset must be one of default, eq7"),
+            usage(["simulate", new, "--preset", "magic", *small], "--preset"),
             usage(["simulate", new, "--n-images", "many"], "--n-images")]
 
 
@@ -573,18 +572,15 @@ def fit_values(root, model):
             refused([*fit, "--target-std", "0"], "target_std must be finite and > 0, got 0.0"),
             usage([*fit, "--target-std", "inf"], "--target-std"),
             usage([*fit, "--target-std", "0.9"], "--target-std"),
-            refused([*fit, "--mode", "magic"],
-                    "mode must be one of auto, none, greyworld, pixel, attenuation, multiview, "
-                    "got 'magic'"),
-            refused([*fit, "--bayer", "XYZW"], "bayer must be one of RGGB, BGGR, GRBG, GBRG")]
+            usage([*fit, "--mode", "magic"], "--mode"),
+            usage([*fit, "--bayer", "XYZW"], "--bayer")]
 
 
 def correct_values(root, model):
     correct = ["correct", root, "--model", model]
     out = ["--out", root.parent / "out"]
     return [usage([*correct, *out, "--workers", "0"], "--workers"),
-            refused([*correct, *out, "--format", "bmp"],
-                    "fmt must be one of auto, png16, tif16, jpg8, got 'bmp'"),
+            usage([*correct, *out, "--format", "bmp"], "--format"),
             refused([*correct, "--out", root / "images"],
                     "images: refusing to write corrected images into an input folder")]
 
@@ -597,12 +593,11 @@ def run_values(root, model):
             usage([*run, "--workers", "0"], "--workers"),
             usage([*run, "--target-mean", "2"], "--target-mean"),
             refused([*run, "--target-std", "-1"], "target_std must be finite and > 0"),
-            refused([*run, "--mode", "magic"], "mode must be one of auto, none, greyworld")]
+            usage([*run, "--mode", "magic"], "--mode")]
 
 
 def run_format(root, model):
-    return [refused(["run", root, "--out", root.parent / "run", "--format", "bmp"],
-                    "fmt must be one of auto, png16, tif16, jpg8, got 'bmp'")]
+    return [usage(["run", root, "--out", root.parent / "run", "--format", "bmp"], "--format")]
 
 
 def ranges_values(root, model):
@@ -612,12 +607,9 @@ def ranges_values(root, model):
                                                    f"{float(value)!r}")
               for value in ("-1", "0", "nan", "inf")),
             usage([*ranges, "--workers", "0"], "--workers"),
-            refused([*ranges, "--method", "magic"],
-                    "method must be one of mesh, points, got 'magic'"),
-            refused([*ranges, "--engine", "magic"],
-                    "engine must be one of raster, embree, got 'magic'"),
-            refused([*ranges, "--build-mesh", "magic"],
-                    "build_mesh method must be one of heightfield, poisson, got 'magic'")]
+            usage([*ranges, "--method", "magic"], "--method"),
+            usage([*ranges, "--engine", "magic"], "--engine"),
+            usage([*ranges, "--build-mesh", "magic"], "--build-mesh")]
 
 
 def sfm_values(root, model):
@@ -626,8 +618,7 @@ def sfm_values(root, model):
     return [usage([*sfm, "--overlap", "0"], "--overlap"),
             usage([*sfm, "--max-features", "0"], "--max-features"),
             usage([*sfm, "--workers", "0"], "--workers"),
-            refused([*sfm, "--matcher", "magic"],
-                    "matcher must be one of sequential, exhaustive, spatial, got 'magic'"),
+            usage([*sfm, "--matcher", "magic"], "--matcher"),
             refused([*sfm, "--camera-model", "MAGIC"],
                     "unsupported camera model 'MAGIC' (not a COLMAP camera model)"),
             refused([*sfm, "--intrinsics", "a,b"],
@@ -643,8 +634,7 @@ def sfm_values(root, model):
                     "scale_from baseline must be positive, got 'baseline=-1'"),
             refused([*sfm, "--vocab-tree", root.parent / "vocab.bin"],
                     "vocab.bin: no such vocabulary tree file"),
-            refused([*sfm, "--mesh", "magic"],
-                    "mesh must be one of heightfield, poisson or None, got 'magic'")]
+            usage([*sfm, "--mesh", "magic"], "--mesh")]
 
 
 def texture_values(root, model):
@@ -676,7 +666,7 @@ def evaluate_values(root, model):
 
 def check_values(root, model):
     return [usage(["check", root, "--bit-depth", "40"], "--bit-depth"),
-            refused(["check", root, "--bayer", "RGGX"], "bayer must be one of RGGB")]
+            usage(["check", root, "--bayer", "RGGX"], "--bayer")]
 
 
 CASES = [pytest.param(func, id=func.__name__) for func in (

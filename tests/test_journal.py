@@ -17,10 +17,12 @@ def test_journal_resumes_only_the_same_job(tmp_path):
     targets = [tmp_path / f"{k}.png" for k in range(3)]
     journal = Journal.begin(tmp_path / "j.json", fingerprint({"a": 1}), targets, [], False)
     targets[0].write_bytes(b"done")
-    (tmp_path / ".1.abc.tmp.png").write_bytes(b"half")  # what a killed atomic write leaves
+    (tmp_path / ".seacolour-tmp-1.abc.png").write_bytes(b"half")  # a killed write's
+    (tmp_path / ".notes.tmp.txt").write_bytes(b"mine")  # a user's file: it stays
     again = Journal.begin(tmp_path / "j.json", fingerprint({"a": 1}), targets, [targets[0]],
                           False)
-    assert again.done == {targets[0]} and not (tmp_path / ".1.abc.tmp.png").exists()
+    assert again.done == {targets[0]} and not (tmp_path / ".seacolour-tmp-1.abc.png").exists()
+    assert (tmp_path / ".notes.tmp.txt").read_bytes() == b"mine"
     with pytest.raises(ValueError, match=r"0\.png exists \(1 outputs would be replaced\) and "
                                          "was not made by this same job"):
         Journal.begin(tmp_path / "j.json", fingerprint({"a": 2}), targets, [targets[0]], False)
@@ -77,7 +79,7 @@ def test_killed_correct_resumes_to_the_uninterrupted_result(big_survey, tmp_path
     assert 3 <= partial < 30
     _cli([*args, "--out", str(tmp_path / "resumed")])
     assert _files(tmp_path / "resumed", "*.png") == _files(tmp_path / "whole", "*.png")
-    assert not list((tmp_path / "resumed").glob(".*.tmp*"))
+    assert not list((tmp_path / "resumed").glob(".seacolour-tmp-*"))
 
 
 def test_killed_ranges_resume_to_the_uninterrupted_result(big_survey, tmp_path):

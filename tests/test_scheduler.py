@@ -201,4 +201,5 @@ def test_a_worker_killed_mid_run_changes_nothing(sim_survey, tmp_path, cluster, 
                        progress=kill_once)
         assert _bytes(tmp_path / "serial", "*.png") == _bytes(tmp_path / "killed", "*.png")
     assert killed.is_set()
-    client.wait_for_workers(2, timeout=60)  # the nanny restarts it for the next test
+    # the nanny restarts it for the next test (slow on a loaded 2-core machine)
+    client.wait_for_workers(2, timeout=300)

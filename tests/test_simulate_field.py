@@ -23,7 +23,7 @@ from seacolour.simulate.render import (
     strobe_irradiance,
 )
 from seacolour.simulate.terrain import survey_terrain
-from seacolour.simulate.writer import build_scene
+from seacolour.simulate.writer import MARKER, build_scene
 from seacolour.survey import read_image, read_range
 
 N_FIELD = 12
@@ -33,8 +33,9 @@ LUMA = np.array([0.2126, 0.7152, 0.0722])
 
 
 def _files(root) -> dict[str, bytes]:
+    """Every rendered file (not the marker, which records the call: its preset name)."""
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file()}
+            if p.is_file() and p.name != MARKER}
 
 
 def _json(result, name: str) -> dict:

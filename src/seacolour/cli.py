@@ -1,8 +1,11 @@
 """The ``seacolour`` command line: one thin command per pipeline stage.
 
 Commands only parse flags, set up logging and progress bars, and call the library; every
-error the library raises for bad input (``ValueError``, ``OSError``) is reported as one line
-on stderr with a non-zero exit code, never as a traceback.
+error is reported as one line on stderr with exit code 1, never as a traceback (bad flag
+values are typer's usage errors, exit code 2). An error that is not the library's input
+error (:func:`seacolour.errors.is_input_error`) may be a bug: ``-v`` logs its traceback.
+Lines that libraries print on their own (tifffile's log, Python warnings, and, under
+:func:`main`, libpng/libjpeg/COLMAP on file descriptor 2) go to the debug log.
 """
 
 from __future__ import annotations
@@ -11,12 +14,16 @@ import enum
 import functools
 import json
 import logging
+import os
+import re
 import shlex
 import sys
+import threading
+import warnings
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
 import typer
 
@@ -35,6 +42,41 @@ app = typer.Typer(
 
 F = TypeVar("F", bound=Callable[..., Any])
 
+# The fixed sets of strings the choice flags take, spelled here so that the CLI does not
+# import the library to build --help; tests/test_hostile_cli.py checks them against the
+# library's constants. As a Literal (or an Enum), a bad value is a usage error (exit code 2)
+# and --help lists the choices.
+FIT_MODES = ("auto", "none", "greyworld", "pixel", "attenuation", "multiview")
+EXPOSURE_SOURCES = ("auto", "exif", "tracks", "off")
+OUTPUT_FORMATS = ("auto", "png16", "tif16", "jpg8")
+OUTPUT_ENCODINGS = ("auto", "linear", "srgb")
+BAYER_PATTERNS = ("RGGB", "BGGR", "GRBG", "GBRG")
+SCHEDULERS = ("local", "synchronous", "threads", "processes")
+PRESETS = ("default", "eq7", "biased", "field")
+RANGE_METHODS = ("mesh", "points")
+ENGINES = ("raster", "embree")
+BUILD_MESH = ("auto", "heightfield", "poisson")
+MATCHERS = ("auto", "sequential", "exhaustive", "spatial")
+SFM_MESH = ("auto", "heightfield", "poisson", "none")
+
+
+# Bayer patterns are taken in any case (rggb too): an Enum, as Literal is case-sensitive.
+BayerChoice = enum.Enum("BayerChoice", {v: v for v in BAYER_PATTERNS}, type=str)
+
+
+def _enum_value(value: enum.Enum | None) -> str | None:
+    """The plain string of an Enum choice, so that the library gets what it documents."""
+    return value if value is None else value.value
+
+
+def _scheduler_value(value: str) -> str:
+    """--scheduler: one of SCHEDULERS or a tcp://HOST:PORT address, else a usage error."""
+    host, _, port = value.removeprefix("tcp://").rpartition(":")
+    if value in SCHEDULERS or (value.startswith("tcp://") and host and port.isdigit()):
+        return value
+    raise typer.BadParameter(f"{value!r} is not one of {', '.join(SCHEDULERS)} or a "
+                             "tcp://HOST:PORT address")
+
 
 class _Exit(Exception):
     """Raised inside a command to stop with a message and a non-zero code."""
@@ -44,20 +86,60 @@ def _error(message: str) -> None:
     typer.secho(f"error: {message}", err=True, fg=typer.colors.RED)
 
 
+def _first_line(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    return lines[0] if lines else type(exc).__name__
+
+
+def _log_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Python warnings (numpy's RuntimeWarnings, ...) go to the debug log, not stderr."""
+    log.debug("%s: %s (%s:%s)", category.__name__, message, filename, lineno)
+
+
+# Third-party loggers without handlers of their own, whose warnings would reach stderr
+# through logging's last resort (tifffile: "<tifffile.TiffPages @...> invalid offset ..."):
+# a NullHandler keeps them off stderr (they still propagate to any root handler), -v shows
+# them with ours.
+_LIBRARY_LOGGERS = ("tifffile", "trimesh", "PIL")
+
+
 def handle_errors(func: F) -> F:
-    """Turn the library's input errors into one-line messages and exit code 1."""
+    """Turn every error into one line on stderr and exit code 1 (130 on Ctrl-C).
+
+    The library's input errors (:func:`seacolour.errors.is_input_error`) are the message
+    alone. Anything else may be a bug: a bare ``ValueError`` (numpy's too) keeps its message,
+    other types get their name and a hint; with ``-v`` their traceback is logged first.
+    """
+    import click
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from seacolour.errors import is_input_error
+
         try:
-            return func(*args, **kwargs)
-        except (ValueError, OSError, _Exit) as exc:
-            message = str(exc).strip().splitlines()
-            _error(message[0] if message else type(exc).__name__)
-            raise typer.Exit(1) from None
+            with warnings.catch_warnings():  # restores showwarning (and the filters) after
+                warnings.showwarning = _log_warning
+                return func(*args, **kwargs)
+        except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
+            raise
         except KeyboardInterrupt:
             _error("interrupted")
             raise typer.Exit(130) from None
+        except _Exit as exc:
+            _error(_first_line(exc))
+            raise typer.Exit(1) from None
+        except Exception as exc:  # noqa: BLE001 - the CLI's one line for every error
+            if is_input_error(exc):
+                _error(_first_line(exc))
+                raise typer.Exit(1) from None
+            if _STATE["verbose"]:
+                log.error("unexpected %s", type(exc).__name__, exc_info=exc)
+            if isinstance(exc, ValueError):
+                _error(_first_line(exc))
+            else:
+                _error(f"unexpected {type(exc).__name__}: {_first_line(exc)}"
+                       + ("" if _STATE["verbose"] else " (run with -v for the traceback)"))
+            raise typer.Exit(1) from None
 
     return wrapper  # type: ignore[return-value]
 
@@ -85,16 +167,25 @@ def _main(
                                    console=_console())]
     log.setLevel(level)
     log.propagate = False
+    for name in _LIBRARY_LOGGERS:
+        logging.getLogger(name).handlers[:] = ([*log.handlers] if verbose
+                                               else [logging.NullHandler()])
     _STATE["quiet"] = quiet
+    _STATE["verbose"] = verbose
 
 
-_STATE: dict[str, bool] = {"quiet": False}
+_STATE: dict[str, bool] = {"quiet": False, "verbose": False}
 
 
 def _console():
     from rich.console import Console
 
-    return Console(stderr=True)
+    # Under native_stderr_filtered fd 2 is a pipe: ask the real stderr whether it is a
+    # terminal, so that progress bars stay live.
+    return Console(stderr=True, force_terminal=_TERMINAL[0])
+
+
+_TERMINAL: list[bool | None] = [None]  # None: let rich tell
 
 
 @contextmanager
@@ -147,27 +238,35 @@ def staged_progress() -> Iterator[Callable[[str], Callable[[int, int], None]]]:
 Workers = Annotated[int | None, typer.Option(min=1, help="Local workers for per-image work "
                                              "(default: the cores, at most 4).")]
 SchedulerOpt = Annotated[str, typer.Option(
-    "--scheduler", help="Where per-image work runs: local (a thread pool sized to the "
-                        "machine), synchronous, threads, processes, or tcp://HOST:PORT of a "
-                        "Dask distributed scheduler. Results are identical on all of them.")]
+    "--scheduler", callback=_scheduler_value,
+    help="Where per-image work runs: local (a thread pool sized to the machine), "
+         "synchronous, threads, processes, or tcp://HOST:PORT of a Dask distributed "
+         "scheduler. Results are identical on all of them.")]
 Strict = Annotated[bool, typer.Option(help="Stop at an unreadable image or range map "
                                            "instead of skipping it with a warning.")]
 BitDepth = Annotated[int | None, typer.Option(
     "--bit-depth", min=8, max=16,
     help="Significant bits of 16-bit images (e.g. 12 for right-aligned 12-bit data).")]
-Bayer = Annotated[str | None, typer.Option(
-    "--bayer", help="Bayer pattern of single-channel raw images: RGGB, BGGR, GRBG or GBRG.")]
+Bayer = Annotated[BayerChoice | None, typer.Option(
+    "--bayer", case_sensitive=False, callback=_enum_value,
+    help="Bayer pattern of single-channel raw images: RGGB, BGGR, GRBG or GBRG.")]
 Srgb = Annotated[bool | None, typer.Option(
     "--srgb/--linear", show_default=False,
     help="Force the images' encoding: sRGB (linearised on read) or linear sensor values. "
          "Default: detected per file (ICC profile, EXIF colour space, PNG sRGB/gAMA; "
          "otherwise 8-bit = sRGB, 16-bit and float = linear).")]
+MaxPixels = Annotated[float | None, typer.Option(
+    "--max-pixels", min=1, show_default=False,
+    help="Refuse an image or range map whose header declares more pixels (width x height) "
+         "than this, before decoding it. Default: 1e8 (100 megapixels).")]
 
 
-def image_options(bit_depth: int | None, bayer: str | None, srgb: bool | None):
+def image_options(bit_depth: int | None, bayer: str | None, srgb: bool | None,
+                  max_pixels: float | None = None):
     from seacolour.survey import ImageOptions
 
-    return ImageOptions(bit_depth=bit_depth, bayer=bayer, srgb=srgb)
+    limit = {} if max_pixels is None else {"max_pixels": max_pixels}
+    return ImageOptions(bit_depth=bit_depth, bayer=bayer, srgb=srgb, **limit)
 
 
 def _parse_size(text: str) -> tuple[int, int]:
@@ -183,7 +282,7 @@ def _parse_size(text: str) -> tuple[int, int]:
 @handle_errors
 def simulate(
     out: Annotated[Path, typer.Argument(help="Survey folder to create.")],
-    preset: Annotated[str, typer.Option(
+    preset: Annotated[Literal[PRESETS], typer.Option(
         help="Simulation preset: default, eq7 (exactly Eq. 7), biased (red crusts on "
              "boulder tops) or field (unequal reflector strobes, sunlight, marine snow, "
              "auto-exposure, imperfect SfM).")] = "default",
@@ -288,16 +387,22 @@ def evaluate(
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
     srgb: Srgb = None,
+    max_pixels: MaxPixels = None,
 ) -> None:
     """Cross-view inconsistency index (and albedo R² with --truth) of an image set."""
     from seacolour.evaluate import evaluate_survey
     from seacolour.survey.io import write_bytes_atomic
 
     if json_out is not None:
+        from seacolour.guard import check_output
+
+        # never over sfm/images.txt, an image or the mesh (--overwrite or not)
+        check_output(json_out, survey, inputs=[images, truth], what="metrics")
         _refuse_overwrite(json_out, overwrite)
     with progress_bar("evaluate") as bar:
         metrics = evaluate_survey(survey, images, truth, n_points=points, seed=seed,
-                                  options=image_options(bit_depth, bayer, srgb), progress=bar)
+                                  options=image_options(bit_depth, bayer, srgb, max_pixels),
+                                  progress=bar)
     _print_metrics({str(images): metrics})
     if json_out is not None:
         write_bytes_atomic(json_out, (json.dumps(metrics, indent=2) + "\n").encode())
@@ -311,13 +416,14 @@ def check(
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
     srgb: Srgb = None,
+    max_pixels: MaxPixels = None,
 ) -> None:
     """Validate a survey folder against the contract, reading every image and range map."""
     from seacolour.progress import track
     from seacolour.survey import discover_survey, load_item
 
     found = discover_survey(survey)
-    options = image_options(bit_depth, bayer, srgb)
+    options = image_options(bit_depth, bayer, srgb, max_pixels)
     for path in found.ignored:
         log.warning("%s: not a supported image format; ignored", path)
     for path in found.orphan_ranges:
@@ -376,14 +482,15 @@ def ranges(
                          ] = None,
     mesh: Annotated[Path | None, typer.Option(help="Mesh in the model's frame (default: "
                                               "SURVEY/mesh.ply|obj).")] = None,
-    method: Annotated[str | None, typer.Option(help="mesh (default when a mesh exists) or "
-                                               "points (interpolate the SfM points).")] = None,
-    build_mesh: Annotated[str | None, typer.Option(
+    method: Annotated[Literal[RANGE_METHODS] | None, typer.Option(
+        help="mesh (default when a mesh exists) or points (interpolate the SfM "
+             "points).")] = None,
+    build_mesh: Annotated[Literal[BUILD_MESH] | None, typer.Option(
         "--build-mesh", help="First mesh the SfM points (heightfield or poisson) into "
                              "SURVEY/mesh.ply, then ray-cast it; auto: a heightfield for a "
                              "downward survey, else --method points.")] = None,
-    engine: Annotated[str, typer.Option(help="raster (z-buffer, default) or embree.")
-                      ] = "raster",
+    engine: Annotated[Literal[ENGINES], typer.Option(
+        help="raster (z-buffer, default) or embree.")] = "raster",
     scale: Annotated[float | None, typer.Option(help="Metres per model unit; declares the "
                                                 "ranges metric.")] = None,
     scheduler: SchedulerOpt = "local",
@@ -426,9 +533,9 @@ def ranges(
 @handle_errors
 def sfm_command(
     survey: Annotated[Path, typer.Argument(help="Survey folder.")],
-    matcher: Annotated[str, typer.Option(help="auto (exhaustive up to 200 images, else "
-                                         "sequential), sequential (with loop closure), "
-                                         "exhaustive or spatial.")] = "auto",
+    matcher: Annotated[Literal[MATCHERS], typer.Option(
+        help="auto (exhaustive up to 200 images, else sequential), sequential (with loop "
+             "closure), exhaustive or spatial.")] = "auto",
     camera_model: Annotated[str, typer.Option("--camera-model", help="COLMAP camera model.")
                             ] = "SIMPLE_RADIAL",
     intrinsics: Annotated[str | None, typer.Option(
@@ -450,9 +557,9 @@ def sfm_command(
                             ] = 4096,
     retry: Annotated[bool, typer.Option(help="Match unregistered images with all others and "
                                         "continue the mapping.")] = True,
-    mesh: Annotated[str, typer.Option(help="Mesh the sparse points: auto (a heightfield for a "
-                                      "downward survey, none for an oblique one: range maps "
-                                      "from the points), heightfield, poisson or none.")
+    mesh: Annotated[Literal[SFM_MESH], typer.Option(
+        help="Mesh the sparse points: auto (a heightfield for a downward survey, none for an "
+             "oblique one: range maps from the points), heightfield, poisson or none.")
                     ] = "auto",
     make_ranges: Annotated[bool, typer.Option("--ranges/--no-ranges",
                                               help="Then compute the range maps.")] = True,
@@ -462,6 +569,7 @@ def sfm_command(
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
     srgb: Srgb = None,
+    max_pixels: MaxPixels = None,
 ) -> None:
     """Structure from motion with COLMAP (pycolmap) on images/, then range maps."""
     from seacolour.ranges import compute_ranges
@@ -488,7 +596,7 @@ def sfm_command(
                          scale_from=scale_from, overlap=overlap, loop_closure=loop_closure,
                          vocab_tree=vocab_tree, max_features=max_features,
                          mesh=None if mesh == "none" else mesh, retry=retry,
-                         options=image_options(bit_depth, bayer, srgb),
+                         options=image_options(bit_depth, bayer, srgb, max_pixels),
                          overwrite=overwrite, progress=progress)
     total = len(result.registered) + len(result.unregistered)
     typer.echo(f"{len(result.registered)} of {total} images registered ({result.matcher} "
@@ -505,18 +613,18 @@ def sfm_command(
         _report_ranges(ranged)
 
 
-Mode = Annotated[str, typer.Option(
+Mode = Annotated[Literal[FIT_MODES], typer.Option(
     help="auto: fit every applicable mode and keep the one most consistent on held-out SfM "
          "tracks that keeps image structure, or the raw images when no mode beats them; "
          "none: exposure normalisation only; greyworld: per channel (Eq. 8-14); pixel: per "
          "pixel (Eq. 15-17); attenuation: per pixel and range (Eq. 18-22); multiview: water, "
          "strobes and lighting calibrated from surface points seen in several images (needs "
          "sfm/ and a mesh).")]
-ExposureOpt = Annotated[str, typer.Option(
+ExposureOpt = Annotated[Literal[EXPOSURE_SOURCES], typer.Option(
     "--exposure", help="Per-image exposure normalisation: auto (EXIF exposure time, "
                        "f-number and ISO when every image has them, else fitted to the SfM "
                        "tracks), exif, tracks or off.")]
-OutputEncoding = Annotated[str, typer.Option(
+OutputEncoding = Annotated[Literal[OUTPUT_ENCODINGS], typer.Option(
     "--output-encoding", help="auto (as the input images; JPEG outputs are sRGB), srgb or "
                               "linear.")]
 Robust = Annotated[bool, typer.Option(
@@ -547,7 +655,7 @@ Grid = Annotated[int, typer.Option(min=1, max=64,
                                         "resolution.")]
 Sample = Annotated[int, typer.Option(min=0, help="Statistics from a seeded random subsample "
                                      "of at most this many images (0: all images).")]
-Format = Annotated[str, typer.Option(
+Format = Annotated[Literal[OUTPUT_FORMATS], typer.Option(
     "--format", help="auto (the input's container: JPEG in, JPEG out; TIFF -> 16-bit TIFF; "
                      "PNG -> 16-bit PNG), png16, tif16 or jpg8.")]
 Overwrite = Annotated[bool, typer.Option(help="Replace existing outputs.")]
@@ -583,6 +691,7 @@ def fit(
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
     srgb: Srgb = None,
+    max_pixels: MaxPixels = None,
     exposure: ExposureOpt = "auto",
 ) -> None:
     """Fit the survey's correction model: one streaming statistics pass, then the fit."""
@@ -591,7 +700,7 @@ def fit(
     with progress_bar("fit") as bar:
         path = fit_survey(survey, mode=mode, out=out, target_mean=target_mean,
                           target_std=target_std, bins=bins, grid=grid, sample=sample or None,
-                          seed=seed, options=image_options(bit_depth, bayer, srgb),
+                          seed=seed, options=image_options(bit_depth, bayer, srgb, max_pixels),
                           scheduler=scheduler, workers=workers, strict=strict, rig=rig,
                           robust=robust, exposure=exposure, overwrite=overwrite,
                           progress=bar, reject_outliers=reject_outliers, lighting=lighting.value)
@@ -613,6 +722,7 @@ def correct(
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
     srgb: Srgb = None,
+    max_pixels: MaxPixels = None,
 ) -> None:
     """Correct every survey image with a model; one output per input stem.
 
@@ -624,7 +734,7 @@ def correct(
     with progress_bar("correct") as bar:
         result = correct_survey(survey, model, out, fmt=fmt, output_encoding=output_encoding,
                                 overwrite=overwrite,
-                                options=image_options(bit_depth, bayer, srgb),
+                                options=image_options(bit_depth, bayer, srgb, max_pixels),
                                 scheduler=scheduler, workers=workers, strict=strict,
                                 progress=bar)
     log.info("%d corrected images in %s%s", len(result.written), out,
@@ -664,9 +774,15 @@ def run(
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
     srgb: Srgb = None,
+    max_pixels: MaxPixels = None,
     exposure: ExposureOpt = "auto",
 ) -> None:
-    """Fit, correct, evaluate and report in one go; metrics.json lands beside the images."""
+    """Fit, correct, evaluate and report in one go; metrics.json lands beside the images.
+
+    Every input is checked before anything is written. Rerun with the same arguments after
+    an interruption (Ctrl-C, a kill), it keeps the stages finished (and the corrected
+    images written) and does the rest.
+    """
     from seacolour.pipeline import run_survey
 
     with staged_progress() as stage:
@@ -675,7 +791,7 @@ def run(
                             target_mean=target_mean, target_std=target_std, bins=bins,
                             grid=grid, sample=sample or None, seed=seed, truth=truth,
                             report=make_report, command=shlex.join(["seacolour", *sys.argv[1:]]),
-                            options=image_options(bit_depth, bayer, srgb),
+                            options=image_options(bit_depth, bayer, srgb, max_pixels),
                             scheduler=scheduler, workers=workers, strict=strict, rig=rig,
                             robust=robust, overwrite=overwrite, progress=stage,
                             reject_outliers=reject_outliers, lighting=lighting.value)
@@ -710,13 +826,15 @@ def texture(
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
     srgb: Srgb = None,
+    max_pixels: MaxPixels = None,
 ) -> None:
     """Project an image set onto the survey mesh: a colour-consistent textured model."""
     from seacolour.texture import texture_model
 
     with progress_bar("texture") as bar:
         result = texture_model(survey, images, out, mesh=mesh, max_views=max_views,
-                               options=image_options(bit_depth, bayer, srgb), progress=bar,
+                               options=image_options(bit_depth, bayer, srgb, max_pixels),
+                               progress=bar,
                                scheduler=scheduler, workers=workers, strict=strict,
                                overwrite=overwrite)
     if result.unseen:
@@ -739,6 +857,7 @@ def consistency(
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
     srgb: Srgb = None,
+    max_pixels: MaxPixels = None,
 ) -> None:
     """Per-vertex variance across overlapping views (paper Sec. IV), side by side per set.
 
@@ -748,18 +867,33 @@ def consistency(
     """
     from seacolour.consistency import consistency_survey
 
-    sets: dict[str, Path] = {}
-    for text in images:
-        name, _, folder = text.rpartition("=")
-        path = Path(folder)
-        sets[name or path.name] = path
+    sets = _image_sets(images)
     with progress_bar("consistency") as bar:
         result = consistency_survey(survey, sets, out, min_views=min_views,
-                                    options=image_options(bit_depth, bayer, srgb),
+                                    options=image_options(bit_depth, bayer, srgb, max_pixels),
                                     overwrite=overwrite, progress=bar)
     _print_regions(result.summary["regions"], list(result.sets))
     for name, path in result.files.items():
         typer.echo(f"{name}: {path}")
+
+
+def _image_sets(texts: list[str]) -> dict[str, Path]:
+    """``--images NAME=DIR`` (or ``DIR``, named after the folder) values, in order.
+
+    A name given twice is refused: a dict would keep only the last folder, silently.
+    """
+    sets: dict[str, Path] = {}
+    for text in texts:
+        name, _, folder = text.rpartition("=")
+        if not folder:
+            raise _Exit(f"--images {text!r}: no folder after '='")
+        path = Path(folder)
+        name = name or path.name
+        if name in sets:
+            raise _Exit(f"--images: image set name {name!r} given twice ({sets[name]} and "
+                        f"{path}); name each set once, e.g. --images raw={sets[name]}")
+        sets[name] = path
+    return sets
 
 
 def _print_regions(regions: list[dict], names: list[str]) -> None:
@@ -801,12 +935,13 @@ def report(
     bit_depth: BitDepth = None,
     bayer: Bayer = None,
     srgb: Srgb = None,
+    max_pixels: MaxPixels = None,
 ) -> None:
     """One static HTML page (works from file://, no server): metrics, plots, 3D view."""
     from seacolour.report import write_report
 
     index = write_report(run_dir, out, survey=survey, overwrite=overwrite,
-                         options=image_options(bit_depth, bayer, srgb))
+                         options=image_options(bit_depth, bayer, srgb, max_pixels))
     typer.echo(f"report: {index}")
 
 
@@ -910,6 +1045,102 @@ def inspect(
     typer.echo("\n".join(lines))
 
 
+# Lines C libraries print straight to file descriptor 2, past Python's sys.stderr: libpng
+# and libjpeg (through OpenCV) on files that decode all the same, OpenCV's own log, and
+# COLMAP's glog lines. The one-line contract leaves no room for them: -v logs them.
+_NATIVE_NOISE = re.compile(
+    rb"(libpng (warning|error): |Corrupt JPEG data|Premature end of JPEG file|"
+    rb"Warning: unknown JFIF|\[ WARN:\d+@|\[ERROR:\d+@|[IWEF]\d{4} \d\d:\d\d:\d\d\.\d+ )")
+_NOISE_STARTS = (b"libpng", b"Corrupt", b"Premature", b"Warning: unk", b"[ WARN", b"[ERROR")
+
+
+def _maybe_noise(pending: bytes) -> bool:
+    """Whether a partial line could still turn out to be native noise (then hold it)."""
+    if _NATIVE_NOISE.match(pending):
+        return True
+    head = pending[:12]
+    if head[:1] in (b"I", b"W", b"E", b"F") and head[1:5].isdigit():
+        return True  # glog's "W1217 11:30:00.123456 ..."
+    return any(start.startswith(head) or head.startswith(start) for start in _NOISE_STARTS)
+
+
+@contextmanager
+def native_stderr_filtered() -> Iterator[None]:
+    """Filter :data:`_NATIVE_NOISE` lines out of file descriptor 2 for the duration.
+
+    fd 2 becomes a pipe; a thread relays everything else (Python's own stderr, the progress
+    bars) to the real stderr as it arrives, and logs the noise at debug level. Used by
+    :func:`main` only: in-process callers (tests) keep their file descriptors.
+    """
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        read, write = os.pipe()
+        os.dup2(write, 2)
+        os.close(write)
+    except (OSError, ValueError, AttributeError):  # no usable fd 2: nothing to filter
+        yield
+        return
+
+    def relay() -> None:
+        pending = b""
+        while True:
+            try:
+                chunk = os.read(read, 65536)
+            except OSError:
+                break
+            if not chunk:
+                break
+            pending += chunk
+            *lines, pending = pending.split(b"\n")
+            out = []
+            for line in lines:
+                if _NATIVE_NOISE.match(line):
+                    # Straight to the real stderr, not through the logger: its handler
+                    # writes to fd 2, this very pipe, which would block this reader.
+                    if log.isEnabledFor(logging.DEBUG):
+                        out.append(b"debug: native stderr: " + line + b"\n")
+                else:
+                    out.append(line + b"\n")
+            if pending and not _maybe_noise(pending):
+                out.append(pending)
+                pending = b""
+            if out:
+                try:
+                    os.write(saved, b"".join(out))
+                except OSError:
+                    break
+        if pending and not _NATIVE_NOISE.match(pending):
+            try:
+                os.write(saved, pending)
+            except OSError:
+                pass
+
+    thread = threading.Thread(target=relay, name="seacolour-stderr", daemon=True)
+    thread.start()
+    _TERMINAL[0] = os.isatty(saved)
+    try:
+        yield
+    finally:
+        _TERMINAL[0] = None
+        try:
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass
+        os.dup2(saved, 2)  # closes the pipe's last write end: the relay sees EOF
+        thread.join(timeout=5.0)  # worker processes may still hold the pipe: do not hang
+        if not thread.is_alive():
+            os.close(read)
+            os.close(saved)
+
+
 def main() -> None:
     """Console-script entry point."""
-    app()
+    with native_stderr_filtered():
+        try:
+            app(standalone_mode=True)
+        except SystemExit as done:
+            code = done.code
+        else:
+            code = 0
+    sys.exit(code)

@@ -71,6 +71,7 @@ from pathlib import Path
 import numpy as np
 
 from seacolour.evaluate import RANGE_TOLERANCE, PointStats, sample_bilinear
+from seacolour.guard import check_output_folder, check_outputs
 from seacolour.progress import Progress
 from seacolour.sfm.model import View
 from seacolour.survey.io import ImageOptions, SurveyError, write_bytes_atomic
@@ -509,19 +510,27 @@ def _regions_png(regions: Sequence[dict], names: Sequence[str]) -> bytes:
     def draw(fig) -> None:
         fig.set_size_inches(11.0, 3.9)
         axes = fig.subplots(1, 2, sharey=True)
-        sizes = [row["size"] for row in regions]
+        sizes = np.array([row["size"] for row in regions], dtype=np.float64)
         for ax, key, title in ((axes[0], "lower_than", "variance across views"),
                                (axes[1], "relative_lower_than",
                                 "relative variance (share of the region's contrast)")):
+            drawn = False
             for a, b in pairs:
-                fraction = [row[key][a][b] for row in regions]
-                ax.plot(sizes, [np.nan if f is None else f for f in fraction], "o-",
-                        label=f"{a} lower than {b}")
+                fraction = np.array([np.nan if row[key][a][b] is None else row[key][a][b]
+                                     for row in regions], dtype=np.float64)
+                shown = np.isfinite(fraction) & (sizes > 0)
+                drawn |= bool(shown.any())
+                ax.plot(sizes[shown], fraction[shown], "o-", label=f"{a} lower than {b}")
             if not pairs:
                 ax.text(0.5, 0.5, "one image set: nothing to compare", ha="center",
                         transform=ax.transAxes)
+            elif not drawn:  # e.g. constant images: no region has a variance to compare
+                ax.text(0.5, 0.5, "no region could be compared", ha="center",
+                        transform=ax.transAxes)
             ax.axhline(0.5, color="0.6", lw=0.8, ls="--")
-            ax.set_xscale("log")
+            # A log axis without one positive point is an error in matplotlib.
+            if drawn:
+                ax.set_xscale("log")
             ax.set_ylim(0, 1.02)
             ax.set_xlabel("region side (world units)")
             ax.set_title(title, fontsize=10)
@@ -652,6 +661,10 @@ def consistency_survey(survey: str | os.PathLike,
     if mesh_path is None:
         raise SurveyError(f"{root.root}: no mesh.ply or mesh.obj; consistency maps need the "
                           "surface model")
+    # Never into (or over) the survey's inputs, an image set compared or the mesh.
+    check_output_folder(out_dir)
+    check_outputs([out_dir, *outputs], root, inputs=[*sets.values(), mesh_path],
+                  what="consistency maps")
     vertices, faces = read_mesh(mesh_path)
     grid = VertexMap.of(vertices, int(map_cells))
 

@@ -27,6 +27,7 @@ variance maps (the paper's Fig. 9): aggregate ``PointStats`` by the face index t
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from collections.abc import Callable, Sequence
@@ -52,6 +53,7 @@ CHANNELS = ("R", "G", "B")
 _DISTORTION_FREE = ("SIMPLE_PINHOLE", "PINHOLE")
 NO_SPREAD = 1e-10
 """Variance of all samples below which an image set counts as constant (not scorable)."""
+log = logging.getLogger(__name__)
 RANGE_TOLERANCE = 0.02
 """Relative range agreement for a point to count as seen: ``|map - distance| <= 2% distance``."""
 
@@ -662,12 +664,9 @@ def colour_cast(sums: ChannelSums) -> float:
 # --------------------------------------------------------------------------------------------
 
 def _read_albedo(path: Path, shape: tuple[int, int]) -> np.ndarray:
-    import tifffile
+    from seacolour.survey.io import read_tiff
 
-    try:
-        albedo = np.asarray(tifffile.imread(path))
-    except Exception as exc:  # tifffile raises many types for broken files
-        raise SurveyError(f"{path}: corrupt or unreadable TIFF ({exc})") from None
+    albedo = read_tiff(path)  # header checked (declared size) before decoding
     if albedo.shape != (*shape, 3) or albedo.dtype.kind != "f":
         raise SurveyError(f"{path}: albedo must be float RGB of shape {(*shape, 3)}, got "
                           f"{albedo.dtype} {albedo.shape}")
@@ -814,12 +813,15 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
     raw_files = None if reference is None else files_by_stem(Path(reference),
                                                              IMAGE_SUFFIXES)[0]
     kept_structure: list[float] = []
+    flat: list[str] = []  # images without spatial variance: constant, e.g. all black
     for view in views:
         image = read_image(images[view.stem], options)
         shape = (view.camera.height, view.camera.width)
         if image.shape[:2] != shape:
             raise SurveyError(f"{images[view.stem]}: image is {image.shape[1]}x{image.shape[0]} "
                               f"but its camera is {shape[1]}x{shape[0]}")
+        if _is_flat(image):
+            flat.append(images[view.stem].name)
         ranges = load_ranges(view)
         if ranges is not None:  # without a range map nothing can be shown visible
             accumulate_view(stats, points, view, image, ranges)
@@ -834,6 +836,14 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
             albedo_sums.add(image, _read_albedo(albedo_files[view.stem], shape))
         step()
 
+    if views and len(flat) == len(views):
+        # Constant images agree perfectly across views: they would score a perfect 0.
+        raise SurveyError(f"{images_dir}: all {len(views)} images are constant (no spatial "
+                          "variance); a constant image set cannot be scored for consistency")
+    if flat:
+        log.warning("%s: %d of %d images are constant (no spatial variance): %s", images_dir,
+                    len(flat), len(views), ", ".join(flat[:5]) + (" ..." if len(flat) > 5
+                                                                  else ""))
     try:
         index, kept = inconsistency_index(stats, min_views)
     except ValueError as exc:
@@ -860,6 +870,12 @@ def evaluate_survey(survey_root: str | os.PathLike, images_dir: str | os.PathLik
     if kept_structure:
         result["structure_kept"] = float(np.median(kept_structure))
     return result
+
+
+def _is_flat(image: np.ndarray) -> bool:
+    """Whether an image has (near-)zero variance over its pixels in every channel."""
+    pixels = np.asarray(image, dtype=np.float64).reshape(-1, image.shape[-1])
+    return bool((pixels.var(axis=0) <= NO_SPREAD).all())
 
 
 def _true_geometry(truth_dir: str | os.PathLike | None) -> dict[str, Path]:

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from seacolour.survey.io import write_bytes_atomic
+from seacolour.survey.io import TEMP_PREFIX, write_bytes_atomic
 
 __all__ = ["Journal", "file_digest", "fingerprint", "read_skipped"]
 
@@ -116,8 +116,12 @@ def read_skipped(path: str | os.PathLike) -> list[str]:
 
 
 def _remove_temporaries(folders: set[Path]) -> None:
-    """Delete the temporary files an interrupted atomic write left (``.<stem>.*.tmp*``)."""
+    """Delete the temporary files an interrupted atomic write left.
+
+    Only ours (:data:`seacolour.survey.io.TEMP_PREFIX`): a user's ``.notes.tmp.txt`` in
+    the output folder is not a temporary of this program and stays.
+    """
     for folder in folders:
-        for tmp in folder.glob(".*.tmp*"):
-            if tmp.is_file():
+        for tmp in folder.glob(f"{TEMP_PREFIX}*"):
+            if tmp.is_file() and not tmp.is_symlink():
                 tmp.unlink(missing_ok=True)

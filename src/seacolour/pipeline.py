@@ -13,13 +13,16 @@ Results are bit for bit the same on every scheduler.
 
 Faults: an image (or range map) that cannot be decoded is skipped with a warning naming it
 and listed in the model (``survey.skipped``) or in the correction's job journal, unless
-``strict``. ``correct`` resumes an interrupted run of the same job (:mod:`seacolour.journal`).
+``strict``. ``correct`` resumes an interrupted run of the same job (:mod:`seacolour.journal`);
+``run`` checks every input before it writes and resumes stage by stage (its own journal,
+:data:`RUN_JOURNAL`, and ``correct``'s for the images).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import logging
 import os
 from collections.abc import Callable, Sequence
@@ -46,6 +49,7 @@ from seacolour.correspondence import (
 )
 from seacolour.exposure import STROBE_POWER, ExposureFit, exposure_from_values, fit_exposure
 from seacolour.fit import check_target, fit_attenuation
+from seacolour.guard import OutputPathError, check_output, check_output_folder, output_lock
 from seacolour.journal import Journal, file_digest, fingerprint
 from seacolour.model import MODEL_NAME, load_model, model_bytes, save_model
 from seacolour.progress import Progress
@@ -429,10 +433,11 @@ def fit_survey(survey: str | os.PathLike, *, mode: str = "auto",
     return path
 
 
-def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed, options,
-         scheduler, workers, strict, overwrite, progress, rig=None, robust=False,
-         exposure="auto", reject_outliers=True, lighting="auto"
-         ) -> tuple[CorrectionParams, Path]:
+def _check_fit_args(*, mode: str, lighting: str, exposure: str, sample: int | None,
+                    bins: int, grid: int, target_mean: float | None,
+                    target_std: float | None) -> int | None:
+    """The fit's arguments checked before any survey file is read (``fit`` and ``run``);
+    returns ``sample``."""
     if mode not in FIT_MODES:
         raise ValueError(f"mode must be one of {', '.join(FIT_MODES)}, got {mode!r}")
     from seacolour.multiview import LIGHTINGS
@@ -442,11 +447,43 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
     if exposure not in EXPOSURE_SOURCES:
         raise ValueError(f"exposure must be one of {', '.join(EXPOSURE_SOURCES)}, "
                          f"got {exposure!r}")
-    if sample is not None:
-        sample = _check_int("sample", sample, 1)
+    _check_int("bins", bins, 1)
+    _check_int("grid", grid, 1)
+    # None: the survey's own, known after the statistics pass
+    check_target(0.5 if target_mean is None else target_mean,
+                 0.16 if target_std is None else target_std)
+    return None if sample is None else _check_int("sample", sample, 1)
+
+
+def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed, options,
+         scheduler, workers, strict, overwrite, progress, rig=None, robust=False,
+         exposure="auto", reject_outliers=True, lighting="auto"
+         ) -> tuple[CorrectionParams, Path]:
+    sample = _check_fit_args(mode=mode, lighting=lighting, exposure=exposure, sample=sample,
+                             bins=bins, grid=grid, target_mean=target_mean,
+                             target_std=target_std)
     found = discover_survey(survey)
     path = Path(out) if out is not None else found.work_dir / MODEL_NAME
+    # never over an image, range map or the SfM model, and not a folder path
+    check_output(path, found, what="a model")
+    if path.is_dir():
+        raise OutputPathError(f"{path}: is a folder; give the model file's path (e.g. "
+                         f"{path / MODEL_NAME})")
     _check_new_file(path, overwrite)
+    # One fit at a time per model folder (the survey's work folder by default).
+    with output_lock(check_output_folder(path.parent), "fit"):
+        return _fit_locked(
+            found, path, mode=mode, target_mean=target_mean, target_std=target_std,
+            bins=bins, grid=grid, sample=sample, seed=seed, options=options,
+            scheduler=scheduler, workers=workers, strict=strict, progress=progress, rig=rig,
+            robust=robust, exposure=exposure, reject_outliers=reject_outliers,
+            lighting=lighting)
+
+
+def _fit_locked(found, path, *, mode, target_mean, target_std, bins, grid, sample, seed,
+                options, scheduler, workers, strict, progress, rig, robust, exposure,
+                reject_outliers, lighting) -> tuple[CorrectionParams, Path]:
+    """:func:`_fit` once the arguments are checked and the model's folder is locked."""
     # before the long pass, not after it (None: the survey's own, known after it)
     check_target(0.5 if target_mean is None else target_mean,
                  0.16 if target_std is None else target_std)
@@ -813,12 +850,14 @@ def _surface_observer(found: Survey, seed: int):
     """The sampler of surface points that the multiview calibration's pass uses."""
     from seacolour.multiview import SurfaceObserver
     from seacolour.sfm.mesh import read_mesh
-    from seacolour.sfm.model import read_model
+    from seacolour.sfm.model import check_camera_sizes, read_model
 
     if found.sfm is None or found.mesh is None:
         raise SurveyError(f"{found.root}: mode 'multiview' needs the SfM model (sfm/) and a "
                           "mesh (mesh.ply) to match surface points across images")
-    return SurfaceObserver.of(*read_mesh(found.mesh), read_model(found.sfm), seed=seed)
+    views = read_model(found.sfm)
+    check_camera_sizes(views, {item.stem: item.image for item in found.items}, found.sfm)
+    return SurfaceObserver.of(*read_mesh(found.mesh), views, seed=seed)
 
 
 def _warn_missing_ranges(found: Survey) -> None:
@@ -830,11 +869,9 @@ def _warn_missing_ranges(found: Survey) -> None:
 
 
 def _output_dir(found: Survey, out_dir: str | os.PathLike) -> Path:
-    out = Path(out_dir)
-    inputs = {found.images_dir.resolve(), (found.root / "ranges").resolve()}
-    if out.resolve() in inputs:
-        raise ValueError(f"{out}: refusing to write corrected images into an input folder")
-    return out
+    # Never into (or replacing) a survey input, through symlinks too; never a file.
+    out = check_output_folder(out_dir)
+    return check_output(out, found, what="corrected images")
 
 
 JOURNAL = ".seacolour-correct.json"
@@ -911,6 +948,15 @@ def correct_survey(survey: str | os.PathLike, model: str | os.PathLike | Correct
     job = fingerprint({"stage": "correct", "model": digest, "fmt": fmt, "encoding": encoding,
                        "options": repr(options), "survey": str(found.root.resolve()),
                        "images": [item.image.name for item in found.items]})
+    # One job at a time per output folder: two models racing would each own some outputs.
+    with output_lock(out, "correct"):
+        return _correct_locked(found, params, out, job, targets, size, fmt, encoding, options,
+                               scheduler, strict, overwrite, progress)
+
+
+def _correct_locked(found, params, out, job, targets, size, fmt, encoding, options, scheduler,
+                    strict, overwrite, progress) -> CorrectResult:
+    """:func:`correct_survey` once its output folder is locked."""
     journal = Journal.begin(out / JOURNAL, job, targets,
                             [t for t in targets if t.exists()], overwrite)
     if params.mode in ("attenuation", "multiview"):
@@ -1075,6 +1121,241 @@ class RunResult:
     skipped: list[str] = field(default_factory=list)
 
 
+#: The run folder's journal: the job's arguments and the stages it finished, so that
+#: rerunning the same job continues it (:func:`run_survey`).
+RUN_JOURNAL = ".seacolour-run.json"
+#: Fewest images that must see a surface point for ``run``'s metrics (the ``min_views`` of
+#: :func:`seacolour.evaluate.evaluate_survey`): a survey with fewer images cannot be scored.
+RUN_MIN_VIEWS = 3
+#: Fewest images ``run`` fits on: the statistics are moments across images.
+RUN_MIN_IMAGES = 2
+
+
+@dataclass
+class _RunPlan:
+    """What :func:`_check_run` found valid: the survey, the run folder and the job."""
+
+    found: Survey
+    out: Path
+    rig: object
+    sample: int | None
+    job: dict
+
+
+def _printable(path: Path) -> str:
+    """``path`` with the bytes of a name that is not valid UTF-8 shown as ``\\xff``."""
+    return os.fsencode(path).decode("utf-8", "backslashreplace")
+
+
+def _check_utf8(path: Path, what: str) -> None:
+    try:
+        str(path).encode("utf-8")
+    except UnicodeEncodeError:
+        raise SurveyError(f"{_printable(path)}: {what} name is not valid UTF-8; rename it (the "
+                          "metrics, plots and report name every file)") from None
+
+
+def _check_run(survey, out, *, mode, compare, fmt, output_encoding, target_mean, target_std,
+               bins, grid, sample, seed, truth, evaluate, report, options, strict, rig,
+               robust, exposure, reject_outliers, lighting) -> _RunPlan:
+    """Every check of the ``run`` stages, before any of them writes: the same checks the
+    stages make (arguments, survey, image sizes, SfM model, mesh, ground truth, output
+    folders), so that a bad input is refused with nothing written rather than after the
+    fit and the correction."""
+    from seacolour.evaluate import _true_geometry
+    from seacolour.guard import check_output
+    from seacolour.sfm.mesh import read_mesh
+    from seacolour.sfm.model import read_model
+
+    _check_format(fmt, output_encoding)
+    sample = _check_fit_args(mode=mode, lighting=lighting, exposure=exposure, sample=sample,
+                             bins=bins, grid=grid, target_mean=target_mean,
+                             target_std=target_std)
+    out = check_output_folder(out)  # a file there: one line, not "[Errno 20]"
+    _check_utf8(Path(os.path.abspath(out)), "run folder")
+    found = discover_survey(survey)
+    _check_utf8(Path(os.path.abspath(found.root)), "survey folder")
+    for item in found.items:
+        _check_utf8(item.image, "image file")
+        if item.range is not None:
+            _check_utf8(item.range, "range map file")
+    evaluates = evaluate and found.sfm is not None
+    least = RUN_MIN_VIEWS if evaluates else RUN_MIN_IMAGES
+    if len(found.items) < least:
+        why = (f"the metrics need surface points seen by {RUN_MIN_VIEWS} images" if evaluates
+               else "its statistics are moments across images")
+        raise SurveyError(f"{found.images_dir}: {len(found.items)} image"
+                          f"{'s' if len(found.items) != 1 else ''}; run needs at least {least} "
+                          f"({why})")
+    if truth is not None:
+        truth = Path(truth)
+        _check_utf8(Path(os.path.abspath(truth)), "ground truth folder")
+        if not truth.is_dir():
+            raise SurveyError(f"{truth}: ground truth folder does not exist" if not
+                              truth.exists() else f"{truth}: ground truth is not a folder")
+        if not (truth / "albedo").is_dir():
+            raise SurveyError(f"{truth}: not a ground truth folder of `seacolour simulate` "
+                              "(no albedo/)")
+    inputs = [truth, None if rig is None or not isinstance(rig, (str, os.PathLike)) else rig]
+    check_output(out, found, inputs=inputs, what="a run")
+    folders = [out / "images", *(out / "compare" / m for m in PAPER_MODES if compare)]
+    for folder in folders:
+        _output_dir(found, folder)
+    rig = _rig(rig)
+    size = _image_size(found.items, options, strict)
+    _preflight(found.items, size)
+    if mode == "multiview" and (found.sfm is None or found.mesh is None):
+        _surface_observer(found, seed)  # refused, naming what multiview lacks
+    wants_mesh = (mode in ("auto", "multiview") or evaluates) and found.mesh is not None
+    if wants_mesh:
+        read_mesh(found.mesh)
+    if found.sfm is not None and (evaluates or mode in ("auto", "multiview")):
+        views = read_model(found.sfm)
+        geometry = _true_geometry(truth) if evaluates else {}
+        if "sfm" in geometry:
+            views = read_model(geometry["sfm"])
+        if "mesh" in geometry:
+            read_mesh(geometry["mesh"])
+        if truth is not None and evaluates:
+            stems = {item.stem for item in found.items}
+            for view in views:
+                path = truth / "albedo" / f"{view.stem}.tif"
+                if view.stem in stems and not path.is_file():
+                    raise SurveyError(f"{path}: missing albedo file for image {view.stem}")
+    job = {"stage": "run", "survey": str(found.root.resolve()),
+           "images": [item.image.name for item in found.items],
+           "inputs": _inputs_digest(found), "mode": mode, "compare": bool(compare),
+           "fmt": fmt, "output_encoding": output_encoding, "target_mean": target_mean,
+           "target_std": target_std, "bins": bins, "grid": grid, "sample": sample,
+           "seed": seed, "truth": None if truth is None else str(Path(truth).resolve()),
+           "evaluate": bool(evaluate), "report": bool(report), "options": repr(options),
+           "strict": bool(strict), "robust": bool(robust), "exposure": exposure,
+           "reject_outliers": bool(reject_outliers), "lighting": lighting,
+           "rig": None if rig is None else repr(rig)}
+    return _RunPlan(found, out, rig, sample, json.loads(json.dumps(job, default=str)))
+
+
+def _inputs_digest(found: Survey) -> str:
+    """Fingerprint of the survey's input files (path, size, modification time): a run is
+    continued only on the inputs it started on."""
+    from seacolour.guard import survey_inputs
+    from seacolour.ranges import RANGES_JSON
+
+    paths = {path for path, _ in survey_inputs(found)}
+    paths.add(found.work_dir / RANGES_JSON)  # the range maps' units (read by fit)
+    entries = []
+    for path in sorted(paths):
+        files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else (
+            [path] if path.is_file() else [])
+        for file in files:
+            st = file.stat()
+            entries.append([_printable(file.relative_to(found.root)), st.st_size,
+                            st.st_mtime_ns])
+    return fingerprint({"files": entries})
+
+
+def _own_files(folder: Path) -> list[Path]:
+    """The files under ``folder`` but the locks and temporaries of this program."""
+    from seacolour.guard import LOCK_NAME
+    from seacolour.survey.io import TEMP_PREFIX
+
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.rglob("*") if not p.is_dir() and p.name != LOCK_NAME
+                  and not p.name.startswith(TEMP_PREFIX))
+
+
+def _differences(old: dict, new: dict) -> str:
+    """What differs between two runs' arguments, for the message."""
+    parts = []
+    for key in sorted(set(old) | set(new)):
+        then, now = old.get(key), new.get(key)
+        if then == now:
+            continue
+        if key == "inputs":
+            parts.append("the survey's files changed since")
+        elif key == "images":
+            parts.append(f"images: {len(then or [])} then, {len(now or [])} now")
+        else:
+            parts.append(f"{key}: {then!r} then, {now!r} now")
+    return "; ".join(parts[:3]) + ("; ..." if len(parts) > 3 else "")
+
+
+@dataclass
+class _RunJournal:
+    """The run folder's journal (:data:`RUN_JOURNAL`): ``{"job": {arguments}, "stages":
+    {name: {"files": [paths relative to the run folder], "value": ...}}, "complete": bool}``.
+
+    A stage is recorded once all its files are written (each atomically), so a stage on
+    record whose files all exist is complete and is kept by a rerun of the same job;
+    redoing a stage drops the record of every later one (they depend on it).
+    """
+
+    path: Path
+    job: dict
+    stages: dict = field(default_factory=dict)
+    confirmed: set = field(default_factory=set)
+
+    @classmethod
+    def begin(cls, out: Path, job: dict, overwrite: bool) -> _RunJournal:
+        """The journal of ``job`` in ``out``: with the stages of an earlier run of the same
+        job on record (none when ``out`` is new or empty, or with ``overwrite``).
+
+        Raises
+        ------
+        ValueError
+            ``out`` holds files of another job (or of no run) and not ``overwrite``.
+        """
+        path = out / RUN_JOURNAL
+        if not _own_files(out) or overwrite:
+            return cls(path, job)
+        try:
+            record = json.loads(path.read_text())
+            previous, stages = record["job"], record["stages"]
+            if not isinstance(previous, dict) or not isinstance(stages, dict):
+                raise TypeError
+        except (OSError, ValueError, KeyError, TypeError):
+            raise ValueError(f"{out} exists and is not empty (and is not a run folder: no "
+                             f"readable {RUN_JOURNAL}); pass overwrite=True (--overwrite) "
+                             "to replace its outputs") from None
+        if previous != job:
+            raise ValueError(f"{out}: holds a run with other arguments "
+                             f"({_differences(previous, job)}); rerun with the same ones to "
+                             "continue it, or pass overwrite=True (--overwrite) to replace it")
+        return cls(path, job, stages)
+
+    def kept(self, name: str) -> bool:
+        """Whether stage ``name`` is on record with all its files; if not, it and every
+        later stage are dropped from the record."""
+        entry = self.stages.get(name)
+        out = self.path.parent
+        if isinstance(entry, dict) and all((out / rel).is_file()
+                                           for rel in entry.get("files", [])):
+            self.confirmed.add(name)
+            return True
+        for later in [k for k in self.stages if k not in self.confirmed]:
+            del self.stages[later]
+        return False
+
+    def value(self, name: str) -> object:
+        return self.stages[name].get("value")
+
+    def done(self, name: str, files: Sequence[Path], value: object = None) -> None:
+        """Record stage ``name`` as complete with its ``files``."""
+        out = self.path.parent
+        self.stages.pop(name, None)
+        self.confirmed.add(name)
+        self.stages[name] = {"files": [str(Path(f).relative_to(out)) for f in files],
+                             "value": value}
+        self.save()
+
+    def save(self, complete: bool = False) -> None:
+        from seacolour.survey.io import write_bytes_atomic
+
+        record = {"job": self.job, "stages": self.stages, "complete": complete}
+        write_bytes_atomic(self.path, (json.dumps(record, indent=2) + "\n").encode())
+
+
 def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
                mode: str = "auto", compare: bool = False, fmt: str = "auto",
                output_encoding: str = "auto",
@@ -1099,51 +1380,104 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
     (``OUT/consistency``), the textured model of the corrected images (``OUT/texture``) and the
     HTML report ``OUT/report/index.html``; ``command`` is the command line the report shows.
 
+    Every input is checked before anything is written (:func:`_check_run`): arguments, the
+    survey and its image sizes, file names (UTF-8), the SfM model, the mesh, the ground
+    truth and the output folders; a survey needs :data:`RUN_MIN_IMAGES` images, and
+    :data:`RUN_MIN_VIEWS` to be evaluated.
+
+    Resumable: ``OUT/.seacolour-run.json`` records the job (its arguments and a fingerprint
+    of the survey's files) and each stage it finished. Rerun with the same arguments after
+    an interruption (Ctrl-C, a kill), it keeps the finished stages (and the corrected
+    images already written) and does the rest; the final files are the same as those of an
+    uninterrupted run (``report/index.html`` but for the date it shows). A folder holding
+    another job's (or no run's) files is refused unless ``overwrite``, which redoes every
+    stage. The run folder is locked while the run writes (:func:`seacolour.guard.output_lock`).
+
     ``progress``, if given, is called with a stage name (``"fit"``, ``"correct"``,
     ``"evaluate raw"`` ...) and returns that stage's ``progress(done, total)`` callback.
     Other parameters are those of :func:`fit_survey` and :func:`correct_survey`.
     """
+    plan = _check_run(survey, out, mode=mode, compare=compare, fmt=fmt,
+                      output_encoding=output_encoding, target_mean=target_mean,
+                      target_std=target_std, bins=bins, grid=grid, sample=sample, seed=seed,
+                      truth=truth, evaluate=evaluate, report=report, options=options,
+                      strict=strict, rig=rig, robust=robust, exposure=exposure,
+                      reject_outliers=reject_outliers, lighting=lighting)
+    journal = _RunJournal.begin(plan.out, plan.job, overwrite)
+    with output_lock(plan.out, "run"):
+        # what a killed run's atomic writes left half done (only ours: TEMP_PREFIX)
+        from seacolour.journal import _remove_temporaries
+
+        _remove_temporaries({plan.out, *(p for p in plan.out.rglob("*") if p.is_dir())})
+        journal.save()
+        try:
+            result = _run_stages(plan, journal, mode=mode, compare=compare, fmt=fmt,
+                                 output_encoding=output_encoding, target_mean=target_mean,
+                                 target_std=target_std, bins=bins, grid=grid, seed=seed,
+                                 truth=truth, evaluate=evaluate, report=report,
+                                 command=command, options=options, scheduler=scheduler,
+                                 workers=workers, strict=strict, robust=robust,
+                                 exposure=exposure, overwrite=overwrite, progress=progress,
+                                 reject_outliers=reject_outliers, lighting=lighting)
+        except Exception:
+            # A bad input only the fit's pass finds (a range map of negative values): if
+            # nothing but the journal was written, leave nothing. Not on Ctrl-C (a
+            # BaseException): that run is to be continued.
+            if _own_files(plan.out) == [journal.path]:
+                journal.path.unlink()
+            raise
+        journal.save(complete=True)
+    return result
+
+
+def _run_stages(plan: _RunPlan, journal: _RunJournal, *, mode, compare, fmt,
+                output_encoding, target_mean, target_std, bins, grid, seed, truth, evaluate,
+                report, command, options, scheduler, workers, strict, robust, exposure,
+                overwrite, progress, reject_outliers, lighting) -> RunResult:
+    """:func:`run_survey`'s stages, each kept when the journal has it complete."""
     from seacolour.evaluate import evaluate_survey
     from seacolour.survey.io import write_bytes_atomic
 
     def bar(stage: str) -> Progress | None:
         return progress(stage) if progress is not None else None
 
-    _check_format(fmt, output_encoding)
-    if mode not in FIT_MODES:
-        raise ValueError(f"mode must be one of {', '.join(FIT_MODES)}, got {mode!r}")
-    out = Path(out)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise ValueError(f"{out} exists and is not empty; pass overwrite=True (--overwrite)")
-    found = discover_survey(survey)
-    _output_dir(found, out / "images")
-    # One statistics pass serves every mode compared: the attenuation fit (and the
-    # multiview calibration) include what the simpler modes need; auto fits them all.
-    fit_mode = mode if mode in ("auto", "multiview") or not compare else "attenuation"
-    params, model_path = _fit(survey, mode=fit_mode, out=out / MODEL_NAME,
-                              target_mean=target_mean, target_std=target_std, bins=bins,
-                              grid=grid, sample=sample, seed=seed, options=options,
-                              scheduler=scheduler, workers=workers, strict=strict,
-                              overwrite=True, progress=bar("fit"), rig=rig, robust=robust,
-                              exposure=exposure, reject_outliers=reject_outliers,
-                              lighting=lighting)
-    chosen = params.mode if mode == "auto" else mode
+    found, out = plan.found, plan.out
+    model_path = out / MODEL_NAME
+    fit_kept = journal.kept("fit")
+    if not fit_kept:
+        # One statistics pass serves every mode compared: the attenuation fit (and the
+        # multiview calibration) include what the simpler modes need; auto fits them all.
+        fit_mode = mode if mode in ("auto", "multiview") or not compare else "attenuation"
+        fitted, _ = _fit(found.root, mode=fit_mode, out=model_path, target_mean=target_mean,
+                         target_std=target_std, bins=bins, grid=grid, sample=plan.sample,
+                         seed=seed, options=options, scheduler=scheduler, workers=workers,
+                         strict=strict, overwrite=True, progress=bar("fit"), rig=plan.rig,
+                         robust=robust, exposure=exposure, reject_outliers=reject_outliers,
+                         lighting=lighting)
+        chosen = fitted.mode if mode == "auto" else mode
+        if fitted.mode != chosen:  # the model file holds the mode asked for
+            save_model(model_path, fitted.with_mode(chosen))
+        journal.done("fit", [model_path])
+    # The correction is that of the model file (as `correct --model` makes it), also when
+    # the fit is kept from an interrupted run.
+    params = load_model(model_path)
+    chosen = params.mode
     # --compare: the paper's three modes beside the run's own
     modes = [m for m in MODES if m == chosen or (compare and m in PAPER_MODES)]
     folders: dict[str, Path] = {}
+    skipped: list[str] = []
     for name in modes:
         folder = out / "images" if name == chosen else out / "compare" / name
-        corrected = correct_survey(survey, params.with_mode(name), folder, fmt=fmt,
-                                   output_encoding=output_encoding, overwrite=True,
-                                   options=options, scheduler=scheduler,
-                                   workers=workers, strict=strict,
+        # correct's own journal keeps the images already made with this model; a new fit
+        # (even of the same job) redoes them all
+        corrected = correct_survey(found.root, params.with_mode(name), folder, fmt=fmt,
+                                   output_encoding=output_encoding,
+                                   overwrite=overwrite or not fit_kept, options=options,
+                                   scheduler=scheduler, workers=workers, strict=strict,
                                    progress=bar(f"correct {name}"))
         if name == chosen:
             skipped = corrected.skipped
         folders[name] = folder
-    if params.mode != chosen:  # the model file holds the mode asked for
-        params = params.with_mode(chosen)
-        save_model(model_path, params)
     result = RunResult(out, model_path, folders[chosen],
                        compared={k: v for k, v in folders.items() if k != chosen},
                        skipped=skipped)
@@ -1152,48 +1486,66 @@ def run_survey(survey: str | os.PathLike, out: str | os.PathLike, *,
     if found.sfm is None:
         log.warning("%s has no sfm/ model: skipping the consistency metrics", found.root)
         return result
-    sets = {"raw": found.images_dir, **{name: folders[name] for name in modes}}
-    for name, folder in sets.items():
-        result.metrics[name] = evaluate_survey(
-            found.root, folder, truth, seed=seed,
-            options=options if name == "raw" else None, progress=bar(f"evaluate {name}"),
-            reference=None if name == "raw" else found.images_dir,
-            reference_options=options)
-    result.metrics_file = write_bytes_atomic(
-        out / "metrics.json", (_json(result.metrics) + "\n").encode())
+    metrics_path = out / "metrics.json"
+    if journal.kept("metrics"):
+        result.metrics = json.loads(metrics_path.read_text())
+    else:
+        sets = {"raw": found.images_dir, **{name: folders[name] for name in modes}}
+        for name, folder in sets.items():
+            result.metrics[name] = evaluate_survey(
+                found.root, folder, truth, seed=seed, min_views=RUN_MIN_VIEWS,
+                options=options if name == "raw" else None,
+                progress=bar(f"evaluate {name}"),
+                reference=None if name == "raw" else found.images_dir,
+                reference_options=options)
+        write_bytes_atomic(metrics_path, (_json(result.metrics) + "\n").encode())
+        journal.done("metrics", [metrics_path])
+    result.metrics_file = metrics_path
     if report:
         _report(result, found, folders, chosen, options, Scheduler.of(scheduler, workers),
-                strict, command, bar)
+                strict, command, bar, journal)
     return result
 
 
 def _report(result: RunResult, found: Survey, folders: dict[str, Path], mode: str,
             options: ImageOptions | None, scheduler: Scheduler, strict: bool,
-            command: str | None,
-            bar: Callable[[str], Progress | None]) -> None:
-    """The run's plots, surface consistency maps, textured model and HTML report."""
+            command: str | None, bar: Callable[[str], Progress | None],
+            journal: _RunJournal) -> None:
+    """The run's plots, surface consistency maps, textured model and HTML report; each
+    kept when the journal has it complete."""
     from seacolour.plots import make_plots
     from seacolour.report import write_report
 
     out = result.out
     sets = {"raw": found.images_dir,
             **{name: folders[name] for name in MODES if name in folders}}
-    result.plots = make_plots(found, result.model, sets, out / "plots", options=options,
-                              overwrite=True, progress=bar("plots"))
+    if journal.kept("plots"):
+        result.plots = {name: out / rel for name, rel in journal.value("plots").items()}
+    else:
+        result.plots = make_plots(found, result.model, sets, out / "plots", options=options,
+                                  overwrite=True, progress=bar("plots"))
+        journal.done("plots", _own_files(out / "plots"),
+                     {name: str(path.relative_to(out)) for name, path in result.plots.items()})
     if found.mesh is not None:
         from seacolour.consistency import consistency_survey
         from seacolour.texture import texture_survey
 
         shown = {name: folder for name, folder in sets.items() if name != "greyworld"}
-        consistency_survey(found.root, shown, out / "consistency", metrics=result.metrics,
-                           options=options, overwrite=True, progress=bar("consistency"))
+        if not journal.kept("consistency"):
+            consistency_survey(found.root, shown, out / "consistency", metrics=result.metrics,
+                               options=options, overwrite=True, progress=bar("consistency"))
+            journal.done("consistency", _own_files(out / "consistency"))
         result.consistency = out / "consistency"
-        result.texture = texture_survey(found.root, folders[mode],
-                                        out / "texture" / "model.ply", overwrite=True,
-                                        scheduler=scheduler, strict=strict,
-                                        progress=bar("texture"))
-    result.report = write_report(out, out / "report", survey=found.root, command=command,
-                                 overwrite=True, options=options)
+        result.texture = out / "texture" / "model.ply"
+        if not journal.kept("texture"):
+            texture_survey(found.root, folders[mode], result.texture, overwrite=True,
+                           scheduler=scheduler, strict=strict, progress=bar("texture"))
+            journal.done("texture", _own_files(out / "texture"))
+    result.report = out / "report" / "index.html"
+    if not journal.kept("report"):
+        write_report(out, out / "report", survey=found.root, command=command,
+                     overwrite=True, options=options)
+        journal.done("report", _own_files(out / "report"))
 
 
 def _json(value: object) -> str:

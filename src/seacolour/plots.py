@@ -751,22 +751,34 @@ def draw_exposure(exposure: ExposureFit) -> Figure:
     One point per image in survey order (relative exposure, geometric mean 1), log scale.
     """
     stems = list(exposure.gains)
-    gains = np.array([exposure.gains[s] for s in stems])
+    gains = np.array([exposure.gains[s] for s in stems], dtype=np.float64)
+    index = np.arange(len(gains))
     fig = _figure(2 * _MAP_WIDTH, 3.0)
     ax = fig.subplots()
-    ax.plot(np.arange(len(gains)), gains, "o-", ms=3, lw=1,
+    # Only positive, finite gains can be drawn on a log axis (all-black images give none):
+    # the others are left out, and an axis without any is drawn empty with a note.
+    shown = np.isfinite(gains) & (gains > 0)
+    ax.plot(index[shown], gains[shown], "o-", ms=3, lw=1,
             label="gains (uncorrelated with the frames' range)" if exposure.free_gains
             else "gains")
     if exposure.free_gains:
-        ax.plot(np.arange(len(gains)), [exposure.gain(s, free=True) for s in stems], "s--",
-                ms=2, lw=0.8, label="exposure only (none, greyworld)")
+        free = np.array([exposure.gain(s, free=True) for s in stems], dtype=np.float64)
+        free_shown = np.isfinite(free) & (free > 0)
+        ax.plot(index[free_shown], free[free_shown], "s--", ms=2, lw=0.8,
+                label="exposure only (none, greyworld)")
         ax.legend(fontsize=7)
-    ax.set_yscale("log")
+    if shown.any():
+        ax.set_yscale("log")
+    else:
+        ax.text(0.5, 0.5, "no finite positive exposure to draw", ha="center",
+                transform=ax.transAxes)
     ax.axhline(1.0, color="0.6", lw=0.8)
     ax.set_xlabel("image (survey order)", fontsize=8)
     ax.set_ylabel("relative exposure", fontsize=8)
+    with np.errstate(all="ignore"):  # gains of 0 (black images): a spread of nan
+        spread = exposure.spread
     ax.set_title(f"Exposure per image (from {exposure.source}): brightest/darkest "
-                 f"{exposure.spread:.2f}x; every image is divided by its own", fontsize=9)
+                 f"{spread:.2f}x; every image is divided by its own", fontsize=9)
     return fig
 
 

@@ -84,6 +84,10 @@ RANGES_JSON = "ranges.json"
 RESIDUAL_WARN = 0.10
 log = logging.getLogger(__name__)
 RANGES_JOURNAL = "ranges-job.json"
+#: Bounds in metres on the ranges a ``scale`` may produce (no camera sees a surface 1000 km
+#: away or a micrometre in front of it): beyond them a scale is a typo, and past float32's
+#: ~3e38 every range would turn unknown (inf) without a word.
+SANE_RANGES_M = (1e-6, 1e6)
 
 
 @dataclass(frozen=True)
@@ -769,6 +773,36 @@ def _check_positive(name: str, value: float) -> float:
     return value
 
 
+def farthest_range(views: Sequence[View], geometry: np.ndarray) -> float:
+    """An upper bound on any range: the farthest corner of the geometry's bounding box from a
+    camera centre, in model units (0 without geometry or views)."""
+    geometry = np.asarray(geometry, dtype=np.float64).reshape(-1, 3)
+    geometry = geometry[np.isfinite(geometry).all(axis=1)]
+    if len(geometry) == 0 or len(views) == 0:
+        return 0.0
+    lo, hi = geometry.min(axis=0), geometry.max(axis=0)
+    corners = np.array([[(lo, hi)[(k >> i) & 1][i] for i in range(3)] for k in range(8)])
+    centres = np.array([v.centre for v in views])
+    with np.errstate(all="ignore"):  # absurd coordinates: inf, refused by the caller
+        return float(np.linalg.norm(centres[:, None] - corners[None], axis=2).max())
+
+
+def _check_scaled_extent(scale: float, factor: float, views: Sequence[View],
+                         geometry: np.ndarray) -> None:
+    """Refuse a ``scale`` that would put the ranges outside :data:`SANE_RANGES_M`."""
+    with np.errstate(all="ignore"):
+        far = farthest_range(views, geometry) * factor
+    lo, hi = SANE_RANGES_M
+    if far == 0.0:
+        return  # no geometry in view: nothing to scale
+    if not math.isfinite(far) or far > hi:
+        raise ValueError(f"scale {scale:g} makes the ranges up to {far:.3g} m, beyond "
+                         f"{hi:g} m: pass the metres per model unit")
+    if far < lo:
+        raise ValueError(f"scale {scale:g} makes every range below {far:.3g} m, under "
+                         f"{lo:g} m: pass the metres per model unit")
+
+
 def _sfm_metric(sfm_dir: Path) -> bool:
     meta = sfm_dir / "seacolour.json"
     if not meta.is_file():
@@ -827,6 +861,29 @@ def _match_survey(views: list[View], survey, model: Path):
     return matched, not_in_survey
 
 
+def _locks_ranges(func):
+    """Run ``func(survey_root, ...)`` holding the locks of ``SURVEY/ranges`` (its outputs)
+    and of ``SURVEY/seacolour`` (its journal and summary; a ``fit`` writing its model there
+    must not read range maps being replaced).
+
+    A second job fails at once naming the first (:func:`seacolour.guard.output_lock`). Not
+    a survey: nothing to lock, ``func`` says what is wrong.
+    """
+    @functools.wraps(func)
+    def locked(survey_root, *args, **kwargs):
+        root = Path(survey_root)
+        if not (root / "images").is_dir():
+            return func(survey_root, *args, **kwargs)
+        from seacolour.guard import output_lock
+
+        with output_lock(root / "ranges", "ranges"), \
+                output_lock(root / "seacolour", "ranges"):
+            return func(survey_root, *args, **kwargs)
+
+    return locked
+
+
+@_locks_ranges
 def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | None = None,
                    mesh: str | os.PathLike | None = None,
                    metashape: str | os.PathLike | None = None, method: str | None = None,
@@ -971,6 +1028,9 @@ def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | N
     if scale is not None:
         metric = True
     factor = extra_scale * (1.0 if scale is None else scale)
+    if scale is not None:
+        _check_scaled_extent(scale, factor, [v for v, _ in matched.values()],
+                             vertices if method == "mesh" else points.xyz)
     if extra_scale != 1.0:
         notes.append(f"mesh matched Metashape's internal frame: ranges scaled by the chunk "
                      f"scale {extra_scale:g}")

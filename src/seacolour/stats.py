@@ -342,10 +342,11 @@ def range_bin_edges(range_maps: Iterable[np.ndarray], bins: int = 32,
     if values.size == 0:
         raise ValueError("range_maps hold no known (finite, positive) range")
     lo, hi = np.percentile(values, [lo_pct, hi_pct])
-    if hi - lo < 1e-6 * max(abs(hi), 1.0):
+    if hi - lo < 1e-6 * hi:
         # A survey at one constant range: give the single value a little room, the fit
-        # will then report narrow_range honestly.
-        half = max(1e-3, 1e-2 * abs(lo))
+        # will then report narrow_range honestly. Relative to the range, so that the edges
+        # stay positive at any scale (a 1e-4 m survey, or ranges in model units).
+        half = 1e-2 * lo
         lo, hi = lo - half, hi + half
     return np.linspace(lo, hi, bins + 1)
 

@@ -1130,6 +1130,12 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
     if mesh_path is None:
         raise SurveyError(f"{image_set.survey.root}: no mesh.ply or mesh.obj; pass a mesh "
                           "to texture")
+    # Never over the survey's inputs (its mesh.ply above all), the images or the mesh read.
+    from seacolour.guard import check_output_folder, check_outputs
+
+    check_output_folder(out.parent)
+    check_outputs(files, image_set.survey, inputs=[images_dir, mesh_path],
+                  what="a textured model")
     vertices, faces = read_mesh(mesh_path)
     area = _surface_area(vertices, faces)
     if not area > 0:

@@ -34,6 +34,7 @@ from urllib.parse import quote
 import numpy as np
 
 import seacolour
+from seacolour.guard import check_output, check_output_folder
 from seacolour.report.mesh import MAX_TRIANGLES, ViewMesh, load_view_mesh, mesh_script
 from seacolour.survey.contract import files_by_stem
 from seacolour.survey.io import (
@@ -52,6 +53,9 @@ REPORT_DIR = "report"
 """Default report folder inside the run folder."""
 
 STATIC_FILES = ("report.css", "report.js", "viewer.js")
+#: What a report reads from its run folder: it never writes into (or over) these.
+RUN_INPUTS = ("images", "compare", "model.npz", "metrics.json", "plots", "consistency",
+              "texture")
 KNOWN_PLOTS = {
     "pixel_fits": "Intensity against range at a few pixels over all images, with the model's "
                   "curve μ(d) = a*·exp(−b·d) + c and μ ± 3σ (Eq. 21-22), or the per-pixel "
@@ -699,7 +703,8 @@ def write_report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None =
     command : str, optional
         The command line to show as the report's origin; default ``sys.argv``, shell-quoted.
     overwrite : bool
-        Replace an existing ``index.html`` (and the assets this report writes).
+        Replace an existing ``index.html`` and the assets this report writes; without it,
+        any of them existing is an error (checked before anything is written).
     options : ImageOptions, optional
         How to read the survey's raw images (bit depth, Bayer pattern, sRGB), as for the run.
     examples : int
@@ -716,8 +721,10 @@ def write_report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None =
     ------
     ValueError
         Naming the file: ``run_dir`` is not a folder, has no (or an unreadable)
-        ``metrics.json`` or ``model.npz``, or ``index.html`` exists and ``overwrite`` is
-        false.
+        ``metrics.json`` or ``model.npz``, ``index.html`` or any asset the report would
+        write (``assets/*``, ``assets/plots/*``, ...) exists and ``overwrite`` is false,
+        or ``out_dir`` is a file or lies in an input (the run's images, model, plots, ...,
+        the survey's ``images/``, ``sfm/``, ...): nothing is written then.
     SurveyError
         If ``survey`` is given and is not a survey folder.
     """
@@ -726,10 +733,11 @@ def write_report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None =
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise ValueError(f"{run_dir}: run folder does not exist")
-    out = Path(out_dir) if out_dir is not None else run_dir / REPORT_DIR
+    out = check_output_folder(Path(out_dir) if out_dir is not None else run_dir / REPORT_DIR)
     index = out / "index.html"
-    if index.exists() and not overwrite:
-        raise ValueError(f"{index} exists; pass overwrite=True (--overwrite) to replace it")
+    # Early, before any work: the files every report writes (the others are checked once
+    # the page knows them, still before anything is written).
+    _check_new([index, *(out / "assets" / name for name in STATIC_FILES)], overwrite)
     if max_triangles < 1:
         raise ValueError(f"max_triangles must be at least 1, got {max_triangles!r}")
     metrics_path, model_path = run_dir / "metrics.json", run_dir / "model.npz"
@@ -738,6 +746,9 @@ def write_report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None =
         raise ValueError(f"{model_path}: no model file; is {run_dir} a `seacolour run` folder?")
     summary = model_summary(load_model(model_path))
     survey_root, why = _survey_root(survey, summary.get("survey") or {})
+    # Not into the run's own inputs (images, model, plots, ...) nor the survey's.
+    check_output(out, survey_root, inputs=[run_dir / name for name in RUN_INPUTS],
+                 what="a report")
     mode = str(summary.get("mode"))
     if command is None:
         command = shlex.join(sys.argv)
@@ -768,9 +779,19 @@ def write_report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None =
         nav="".join(f'<a href="#{ident}">{_e(title)}</a>' for ident, title, _ in sections),
         sections="\n".join(_section(*s) for s in sections),
         scripts="\n".join(f'<script src="{_src(s)}"></script>' for s in page.scripts))
+    _check_new([index, *(out / rel for rel in page.assets)], overwrite)
     for rel, data in page.assets.items():  # the page last: it never points at missing files
         _write(out / rel, data)
     return _write(index, text.encode("utf-8"))
+
+
+def _check_new(paths: Iterable[Path], overwrite: bool) -> None:
+    """Refuse (without ``overwrite``) to replace any file the report would write."""
+    if overwrite:
+        return
+    for path in paths:
+        if path.exists():
+            raise ValueError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
 
 
 def _write(path: Path, data: bytes) -> Path:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.sfm.mesh import validate_mesh
 from seacolour.survey.io import SurveyError
 
 MAX_TRIANGLES = 200_000
@@ -68,12 +69,9 @@ def _read_coloured(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | Non
         mesh = trimesh.load(path, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types for broken files
         raise SurveyError(f"{path}: cannot read mesh ({exc})") from None
-    faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
-    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
-        raise SurveyError(f"{path}: mesh has no triangles")
-    vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    if not np.isfinite(vertices).all():
-        raise SurveyError(f"{path}: mesh has non-finite vertex coordinates")
+    # The one mesh validation every command uses (same message for the same fault).
+    vertices, faces = validate_mesh(getattr(mesh, "vertices", np.zeros((0, 3))),
+                                    getattr(mesh, "faces", np.zeros((0, 3), np.int64)), path)
     colors = None
     visual = getattr(mesh, "visual", None)
     kind = getattr(visual, "kind", None)

@@ -32,8 +32,72 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.
     return vertices, faces.astype(np.int64, copy=False)
 
 
+def validate_mesh(vertices: np.ndarray, faces: np.ndarray, path: str | os.PathLike
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a mesh read from ``path``; every command that loads a mesh goes through this.
+
+    One check, so that a malformed mesh gets the same one-line message from every command
+    (ranges, texture, evaluate, consistency, fit/run in mode multiview) instead of an
+    ``IndexError`` deep inside one stage and unrelated messages in the others.
+
+    Parameters
+    ----------
+    vertices : numpy.ndarray
+        ``(V, 3)`` vertex coordinates.
+    faces : numpy.ndarray
+        ``(F, 3)`` integer vertex indices.
+    path : str or os.PathLike
+        The mesh file, named in the messages.
+
+    Returns
+    -------
+    vertices : numpy.ndarray
+        ``(V, 3)`` float64.
+    faces : numpy.ndarray
+        ``(F, 3)`` int64.
+
+    Raises
+    ------
+    SurveyError
+        No faces, faces that are not triangles, a face index that is negative or past the
+        last vertex, a non-finite vertex coordinate, or zero total surface area.
+    """
+    vertices = np.asarray(vertices)
+    faces = np.asarray(faces)
+    if faces.ndim != 2 or len(faces) == 0:
+        raise SurveyError(f"{path}: mesh has no faces")
+    if faces.shape[1] != 3 or faces.dtype.kind not in "iu":
+        raise SurveyError(f"{path}: mesh faces must be triangles of integer vertex indices, "
+                          f"got shape {faces.shape} and dtype {faces.dtype}")
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or vertices.dtype.kind not in "fiu":
+        raise SurveyError(f"{path}: mesh vertices must be (V, 3) numbers, got shape "
+                          f"{vertices.shape} and dtype {vertices.dtype}")
+    vertices = vertices.astype(np.float64, copy=False)
+    faces = faces.astype(np.int64, copy=False)
+    bad = np.flatnonzero(~np.isfinite(vertices).all(axis=1))
+    if len(bad):
+        raise SurveyError(f"{path}: mesh vertex {bad[0]} has a non-finite coordinate "
+                          f"({', '.join(f'{c:g}' for c in vertices[bad[0]])})"
+                          + (f" ({len(bad)} such vertices)" if len(bad) > 1 else ""))
+    low, high = faces.min(axis=1), faces.max(axis=1)
+    if low.min() < 0:
+        k = int(np.argmax(low < 0))
+        raise SurveyError(f"{path}: mesh face {k} has a negative vertex index {low[k]}")
+    if high.max() >= len(vertices):
+        k = int(np.argmax(high >= len(vertices)))
+        raise SurveyError(f"{path}: mesh face {k} indexes vertex {high[k]} but the mesh has "
+                          f"{len(vertices)} vertices (0..{len(vertices) - 1})")
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    with np.errstate(all="ignore"):  # huge coordinates overflow to inf: area > 0 all the same
+        area = 0.5 * float(np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
+    if not area > 0:
+        raise SurveyError(f"{path}: mesh has zero surface area ({len(faces)} degenerate "
+                          "faces)")
+    return vertices, faces
+
+
 def read_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """Read a triangle mesh.
+    """Read and validate a triangle mesh (see :func:`validate_mesh`).
 
     Returns
     -------
@@ -45,21 +109,29 @@ def read_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     Raises
     ------
     SurveyError
-        If the file cannot be read or holds no triangles.
+        If the file cannot be read or fails :func:`validate_mesh`.
     """
     import trimesh
 
     path = Path(path)
     if not path.is_file():
-        raise SurveyError(f"{path}: no such mesh file")
+        raise SurveyError(f"{path}: no such mesh file" if not path.exists()
+                          else f"{path}: is a folder, not a mesh file")
     try:
-        mesh = trimesh.load(path, force="mesh", process=False)
-    except Exception as exc:
-        raise SurveyError(f"{path}: cannot read mesh ({exc})") from None
-    faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
-    if faces.ndim != 2 or len(faces) == 0:
+        with np.errstate(all="ignore"):  # trimesh's own arithmetic on odd files
+            mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types for broken files
+        raise SurveyError(f"{path}: cannot read mesh ({_first_line(exc)})") from None
+    faces = getattr(mesh, "faces", None)
+    vertices = getattr(mesh, "vertices", None)
+    if faces is None or vertices is None:
         raise SurveyError(f"{path}: mesh has no faces")
-    return np.asarray(mesh.vertices, dtype=np.float64), faces
+    return validate_mesh(vertices, faces, path)
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    return lines[0] if lines else type(exc).__name__
 
 
 def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,

@@ -10,6 +10,7 @@ projections and rays are in the image as stored (the distorted pixel grid).
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -214,29 +215,171 @@ def write_colmap_text(folder: str | os.PathLike, views: list[View],
     return folder
 
 
-def _camera_problem(folder: Path) -> str | None:
-    """Name the first unsupported camera model or wrong parameter count in cameras.txt."""
+def _int(text: str) -> int | None:
+    try:
+        return int(text)
+    except ValueError:
+        return None
+
+
+def _floats(parts: list[str]) -> str | None:
+    """The first of ``parts`` that is not a number, quoted, or ``None``."""
+    for part in parts:
+        try:
+            float(part)
+        except ValueError:
+            return repr(part)
+    return None
+
+
+def _data_lines(path: Path) -> list[tuple[int, str]]:
+    """``(line number, line)`` of a COLMAP text file, comments and blank lines left out."""
+    return [(number, line) for number, line in enumerate(_text_lines(path), start=1)
+            if line.strip() and not line.lstrip().startswith("#")]
+
+
+def _text_lines(path: Path) -> list[str]:
+    try:
+        return path.read_bytes().decode("utf-8").splitlines()
+    except UnicodeDecodeError as exc:
+        raise _TextProblem(path, None, f"not a text file (byte {exc.start} is not UTF-8)"
+                           ) from None
+
+
+class _TextProblem(Exception):
+    def __init__(self, path: Path, line: int | None, problem: str) -> None:
+        where = f"{path}: line {line}" if line is not None else str(path)
+        super().__init__(f"{where}: {problem}")
+
+
+def _check_cameras(path: Path) -> set[int]:
     import pycolmap
 
-    path = folder / "cameras.txt"
-    if not path.is_file():
-        return None
-    try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError):
-        return None
-    for number, line in enumerate(lines, start=1):
+    ids: set[int] = set()
+    for number, line in _data_lines(path):
         parts = line.split()
-        if not parts or parts[0].startswith("#") or len(parts) < 4:
-            continue
+        if len(parts) < 4:
+            raise _TextProblem(path, number, f"expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS[], "
+                                             f"got {len(parts)} fields")
+        cid, width, height = _int(parts[0]), _int(parts[2]), _int(parts[3])
+        if cid is None or width is None or height is None or width < 1 or height < 1:
+            raise _TextProblem(path, number, "CAMERA_ID, WIDTH and HEIGHT must be positive "
+                                             f"integers, got {' '.join(parts[:4])!r}")
         try:
             expected = len(pycolmap.Camera.create_from_model_name(1, parts[1], 1.0, 2, 2).params)
         except Exception:
-            return f"cameras.txt line {number}: unsupported camera model {parts[1]!r}"
+            raise _TextProblem(path, number, f"unsupported camera model {parts[1]!r}"
+                               ) from None
         if len(parts) - 4 != expected:
-            return (f"cameras.txt line {number}: camera model {parts[1]} takes {expected} "
-                    f"parameters, got {len(parts) - 4}")
+            raise _TextProblem(path, number, f"camera model {parts[1]} takes {expected} "
+                                             f"parameters, got {len(parts) - 4}")
+        bad = _floats(parts[4:])
+        if bad is not None:
+            raise _TextProblem(path, number, f"camera parameter {bad} is not a number")
+        if cid in ids:
+            raise _TextProblem(path, number, f"camera {cid} is defined twice")
+        ids.add(cid)
+    return ids
+
+
+def _check_images(path: Path, cameras: set[int]) -> set[int]:
+    ids: set[int] = set()
+    lines = _text_lines(path)
+    number = 0
+    while number < len(lines):
+        line = lines[number]
+        number += 1
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) < 10:
+            raise _TextProblem(path, number, "expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID "
+                                             f"NAME, got {len(parts)} fields")
+        iid, cid = _int(parts[0]), _int(parts[8])
+        bad = _floats(parts[1:8])
+        if iid is None or cid is None:
+            raise _TextProblem(path, number, "IMAGE_ID and CAMERA_ID must be integers, got "
+                                             f"{parts[0]!r} and {parts[8]!r}")
+        if bad is not None:
+            raise _TextProblem(path, number, f"pose value {bad} is not a number")
+        if cameras and cid not in cameras:
+            raise _TextProblem(path, number, f"camera {cid} is not in cameras.txt")
+        if iid in ids:
+            raise _TextProblem(path, number, f"image {iid} is listed twice")
+        ids.add(iid)
+        # The next line, empty or not, holds the image's 2D points: (X, Y, POINT3D_ID)...
+        points = lines[number].split() if number < len(lines) else []
+        number += 1
+        if len(points) % 3 or _floats(points) is not None or any(
+                _int(v) is None for v in points[2::3]):
+            raise _TextProblem(path, number, "expected the image's 2D points as triples X Y "
+                                             "POINT3D_ID after its pose line")
+    return ids
+
+
+def _check_points(path: Path, images: set[int]) -> None:
+    ids: set[int] = set()
+    for number, line in _data_lines(path):
+        parts = line.split()
+        if len(parts) < 8 or (len(parts) - 8) % 2:
+            raise _TextProblem(path, number, "expected POINT3D_ID X Y Z R G B ERROR and "
+                                             "(IMAGE_ID POINT2D_IDX) pairs, got "
+                                             f"{len(parts)} fields")
+        pid = _int(parts[0])
+        bad = _floats(parts[1:8])
+        if pid is None or bad is not None:
+            raise _TextProblem(path, number, f"point value {bad or repr(parts[0])} is not a "
+                                             "number")
+        rgb = [_int(v) for v in parts[4:7]]
+        if any(c is None or not 0 <= c <= 255 for c in rgb):
+            raise _TextProblem(path, number, f"colour must be three integers 0-255, got "
+                                             f"{' '.join(parts[4:7])!r}")
+        track = [_int(v) for v in parts[8:]]
+        if any(v is None for v in track):
+            raise _TextProblem(path, number, "track entries must be integers")
+        missing = [v for v in track[::2] if images and v not in images]
+        if missing:
+            raise _TextProblem(path, number, f"track names image {missing[0]}, which is not "
+                                             "in images.txt")
+        if pid in ids:
+            raise _TextProblem(path, number, f"point {pid} is listed twice")
+        ids.add(pid)
+
+
+def _text_problem(folder: Path) -> str | None:
+    """Name the file and line of the first malformed entry of a COLMAP text model.
+
+    COLMAP's own reader reports only its C++ check (``Check failed: line_stream >> ...``):
+    this reads the text files the same way, to say which line is wrong and why.
+    """
+    try:
+        cameras = _check_cameras(folder / "cameras.txt") if (folder / "cameras.txt"
+                                                             ).is_file() else set()
+        images = _check_images(folder / "images.txt", cameras) if (folder / "images.txt"
+                                                                   ).is_file() else set()
+        if (folder / "points3D.txt").is_file():
+            _check_points(folder / "points3D.txt", images)
+    except _TextProblem as exc:
+        return str(exc)
+    except OSError as exc:
+        return f"{exc.filename}: cannot read ({exc.strerror})"
     return None
+
+
+def _colmap_error(folder: Path, exc: Exception) -> SurveyError:
+    """One line for a model pycolmap could not read: the file and line when it is text."""
+    problem = _text_problem(folder)
+    if problem is not None:
+        return SurveyError(problem)
+    message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    # COLMAP's check strings ("[file.cc:123] Check failed: stream >> x >> y") and C++
+    # library errors ("unordered_map::at") name its own source, not the input.
+    if re.search(r"Check failed|::|\.(cc|h|cpp):\d", message):
+        files = sorted(p.name for p in folder.glob("*") if p.suffix in (".bin", ".txt")
+                       and p.stem in ("cameras", "images", "points3D", "rigs", "frames"))
+        message = "corrupt or truncated model files" + (f": {', '.join(files)}" if files
+                                                        else "")
+    return SurveyError(f"{folder}: cannot read COLMAP model ({message})")
 
 
 def read_model(folder: str | os.PathLike) -> list[View]:
@@ -255,8 +398,7 @@ def read_model(folder: str | os.PathLike) -> list[View]:
     try:
         rec = pycolmap.Reconstruction(str(folder))
     except Exception as exc:
-        raise SurveyError(f"{folder}: cannot read COLMAP model "
-                          f"({_camera_problem(folder) or exc})") from None
+        raise _colmap_error(folder, exc) from None
     views = []
     for image_id in sorted(rec.reg_image_ids()):
         image = rec.image(image_id)
@@ -269,6 +411,34 @@ def read_model(folder: str | os.PathLike) -> list[View]:
     if not views:
         raise SurveyError(f"{folder}: COLMAP model has no registered images")
     return views
+
+
+def check_camera_sizes(views: list[View], images: dict[str, Path],
+                       model: str | os.PathLike) -> None:
+    """Refuse an image whose size (from its header) differs from its camera's in the model.
+
+    Parameters
+    ----------
+    views : list of View
+        The model's registered views.
+    images : dict of str to pathlib.Path
+        Image stem -> file; stems without a view are not checked.
+    model : path-like
+        The model folder, named in the message.
+
+    Raises
+    ------
+    SurveyError
+        Naming the first image file whose size is not its camera's.
+    """
+    from seacolour.survey.io import image_size
+
+    for view in views:
+        path = images.get(view.stem)
+        size = None if path is None else image_size(path)
+        if size is not None and size != (view.camera.width, view.camera.height):
+            raise SurveyError(f"{path}: image is {size[0]}x{size[1]} but its camera in "
+                              f"{model} is {view.camera.width}x{view.camera.height}")
 
 
 @dataclass(frozen=True)
@@ -310,7 +480,7 @@ def read_points(folder: str | os.PathLike) -> SparsePoints:
     try:
         rec = pycolmap.Reconstruction(str(folder))
     except Exception as exc:
-        raise SurveyError(f"{folder}: cannot read COLMAP model ({exc})") from None
+        raise _colmap_error(folder, exc) from None
     names = {image_id: rec.image(image_id).name for image_id in rec.reg_image_ids()}
     xyz = np.zeros((rec.num_points3D(), 3))
     colors = np.zeros((len(xyz), 3), np.uint8)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.guard import OutputPathError
 from seacolour.progress import track
 from seacolour.ranges import RayCaster
 from seacolour.sfm.mesh import write_ply
@@ -112,18 +113,48 @@ def _check_args(out, preset, n_images, size, seed, progress) -> tuple[Path, Simu
     return Path(out), params, (int(width), int(height))
 
 
-SURVEY_OUTPUTS = ("images", "ranges", "sfm", "mesh.ply")
+#: Written first into the survey and the truth folder: ``overwrite`` only deletes the
+#: outputs of a folder that holds it (a real survey has none).
+MARKER = "simulation.json"
+SURVEY_OUTPUTS = ("images", "ranges", "sfm", "mesh.ply", MARKER)
 TRUTH_OUTPUTS = ("albedo", "ranges", "params.json", "a.tif", "sfm", "mesh.ply", "snow",
-                 "exposure.json", "lighting.json")
+                 "exposure.json", "lighting.json", MARKER)
 
 
-def _check_folder(path: Path, name: str, overwrite: bool) -> None:
-    """Refuse a file, or a non-empty folder unless ``overwrite``."""
+def _check_folder(path: Path, name: str, overwrite: bool, ours: tuple[str, ...]) -> None:
+    """Refuse a file, a non-empty folder unless ``overwrite``, and with ``overwrite`` a
+    folder holding any of ``ours`` that is not a simulator output (no :data:`MARKER`)."""
     if path.exists() and not path.is_dir():
         raise ValueError(f"{name} {str(path)!r} exists and is not a folder")
-    if path.is_dir() and any(path.iterdir()) and not overwrite:
+    if not path.is_dir() or not any(path.iterdir()):
+        return
+    if not overwrite:
         raise ValueError(f"{name} {str(path)!r} is not empty; pass overwrite=True to "
                          "replace a simulated survey there")
+    doomed = [entry for entry in ours if entry != MARKER
+              and ((path / entry).exists() or (path / entry).is_symlink())]
+    if doomed and not _simulated(path):
+        raise OutputPathError(f"{path}: not a simulated survey (no {MARKER}); overwrite "
+                              f"would delete its {', '.join(doomed)}: refusing (remove them "
+                              "yourself or simulate into another folder)")
+
+
+def _simulated(path: Path) -> bool:
+    """Whether ``path`` was written by the simulator: its marker, or (folders written
+    before the marker existed) the simulator's sfm/seacolour.json or truth params.json."""
+    if (path / MARKER).is_file():
+        return True
+    try:
+        units = json.loads((path / "sfm" / SFM_JSON).read_text())
+        if isinstance(units, dict) and units.get("source") == "seacolour simulate":
+            return True
+    except (OSError, ValueError):
+        pass
+    try:
+        meta = json.loads((path / "params.json").read_text())
+        return isinstance(meta, dict) and {"params", "preset", "seed"} <= meta.keys()
+    except (OSError, ValueError):
+        return False
 
 
 def _clear_outputs(path: Path, ours: tuple[str, ...]) -> None:
@@ -135,6 +166,15 @@ def _clear_outputs(path: Path, ours: tuple[str, ...]) -> None:
         elif target.exists() or target.is_symlink():
             target.unlink()
     path.mkdir(parents=True, exist_ok=True)
+
+
+def _write_marker(path: Path, preset: object, seed: int, n_images: int,
+                  size: tuple[int, int]) -> None:
+    """Mark ``path`` as a simulator output (same arguments, same bytes: no paths, no time)."""
+    record = {"written_by": "seacolour simulate", "preset": preset if isinstance(preset, str)
+              else "custom", "seed": int(seed), "n_images": int(n_images),
+              "size": list(size)}
+    write_bytes_atomic(path / MARKER, (json.dumps(record, indent=1) + "\n").encode())
 
 
 def simulate_survey(out: str | os.PathLike, *, preset: str | SimulationParams = "default",
@@ -154,6 +194,8 @@ def simulate_survey(out: str | os.PathLike, *, preset: str | SimulationParams = 
                                      with their true observations
         OUT/mesh.ply                 the terrain mesh that was rendered (albedo vertex
                                      colours), or its imperfect reconstruction (mesh_*)
+        OUT/simulation.json          marks a simulator output (also in OUT-truth/): only
+                                     such a folder is replaced with ``overwrite``
         OUT-truth/albedo/<stem>.tif  float32 RGB true albedo seen by each pixel, 0 on a miss
         OUT-truth/ranges/<stem>.tif  the true range maps
         OUT-truth/sfm/               the same COLMAP model with the true poses
@@ -208,7 +250,8 @@ def simulate_survey(out: str | os.PathLike, *, preset: str | SimulationParams = 
         Called as ``progress(done, n_images)`` after each image.
     overwrite : bool
         Replace the outputs of an earlier simulation in non-empty ``out`` / ``<out>-truth``
-        (only the files and folders listed above are removed).
+        (only the files and folders listed above are removed), and only of a folder the
+        simulator wrote (its ``simulation.json``): a real survey is never deleted.
 
     Returns
     -------
@@ -223,10 +266,13 @@ def simulate_survey(out: str | os.PathLike, *, preset: str | SimulationParams = 
     out, params, size = _check_args(out, preset, n_images, size, seed, progress)
     n_images = int(n_images)
     truth = truth_dir(out)
-    _check_folder(out, "out", overwrite)
-    _check_folder(truth, "truth folder", overwrite)
+    _check_folder(out, "out", overwrite, SURVEY_OUTPUTS)
+    _check_folder(truth, "truth folder", overwrite, TRUTH_OUTPUTS)
     _clear_outputs(out, SURVEY_OUTPUTS)
     _clear_outputs(truth, TRUTH_OUTPUTS)
+    # Before anything else: an interrupted simulation is still ours to overwrite.
+    for folder in (out, truth):
+        _write_marker(folder, preset, seed, n_images, size)
 
     scene = build_scene(params, n_images, size, seed)
     renderer = Renderer(params, scene.terrain, scene.camera, scene.caster)

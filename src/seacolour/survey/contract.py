@@ -121,6 +121,8 @@ def discover_survey(root: str | os.PathLike) -> Survey:
         If the folder or its ``images/`` is missing or empty, or two files share a stem.
     """
     root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise SurveyError(f"{root}: is a file, not a survey folder")
     if not root.is_dir():
         raise SurveyError(f"{root}: survey folder does not exist")
     images_dir = root / "images"
@@ -157,7 +159,7 @@ def load_item(item: SurveyItem, options: ImageOptions | None = None
     image = read_image(item.image, options)
     if item.range is None:
         return image, None
-    ranges = read_range(item.range)
+    ranges = read_range(item.range, (options or ImageOptions()).max_pixels)
     if ranges.shape != image.shape[:2]:
         raise SurveyError(
             f"{item.range}: range map is {ranges.shape[1]}x{ranges.shape[0]} but image "

@@ -15,23 +15,43 @@ Images are returned as ``float32`` arrays of shape ``(H, W, 3)`` in RGB order wi
 * the sRGB transfer function is inverted after normalisation for sRGB-encoded files:
   ``srgb=True``, or by default when the file says so or is 8-bit (:func:`image_encoding`).
 
+Limits and layout (checked from the header, before anything is decoded)
+------------------------------------------------------------------------
+A file whose header declares more than ``max_pixels`` pixels (:data:`MAX_PIXELS`, 100
+megapixels, by default; ``--max-pixels``) is refused, and so is one whose image data
+(PNG chunks, JPEG scans, TIFF strips) would take far more bytes than its pixels: neither is
+ever allocated or read. Only the bytes up to a PNG's ``IEND`` or a JPEG's ``EOI`` are
+memory-mapped and decoded; bytes after the end marker are valid and never read, a missing
+end marker is "corrupt or truncated" (:mod:`seacolour.survey.headers`). PNG grey+alpha is
+refused like grey (without a Bayer pattern) and never taken as RGB. EXIF Orientation is not
+applied: pixels are read as stored, as SfM tools read them (a warning says so).
+
 Range maps are returned as ``float32`` arrays of shape ``(H, W)`` in metres (or model units):
 the Euclidean distance from the camera centre to the surface point each pixel sees. Zero, NaN
 and inf mean "unknown" in files and are returned as NaN; negative ranges are an error.
 
 All writers are atomic: the data go to a temporary file in the destination folder, which is
-then renamed over the destination, so an interrupted write never leaves a partial file.
+then renamed over the destination, so an interrupted write never leaves a partial file. The
+temporaries are named ``.seacolour-tmp-*`` (:data:`TEMP_PREFIX`), so that a resumed job
+removes only its own; a write that fails (disk full, no permission) raises
+:class:`WriteError` naming the destination.
 """
 
 from __future__ import annotations
 
+import errno
+import logging
+import math
+import mmap
 import os
 import tempfile
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from seacolour.errors import SeacolourError
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
 RANGE_SUFFIXES = (".tif", ".tiff", ".npy", ".exr")
@@ -39,9 +59,22 @@ IMAGE_FORMATS = {"png16": (".png",), "tif16": (".tif", ".tiff"), "jpg8": (".jpg"
 BAYER_PATTERNS = ("RGGB", "BGGR", "GRBG", "GBRG")
 ENCODINGS = ("linear", "srgb")
 
+log = logging.getLogger(__name__)
 
-class SurveyError(ValueError):
+
+class SurveyError(SeacolourError):
     """A survey file or folder that breaks the contract; the message names the path."""
+
+
+class WriteError(OSError):
+    """A write that failed (disk full, no permission, ...); the message names the path.
+
+    Built as ``WriteError(errno, "PATH: what failed (reason)")``: ``errno`` is kept for
+    callers, and ``str()`` is the message alone, without the ``[Errno N]`` prefix.
+    """
+
+    def __str__(self) -> str:
+        return str(self.strerror) if self.strerror else super().__str__()
 
 
 class UnreadableFileError(SurveyError):
@@ -50,6 +83,16 @@ class UnreadableFileError(SurveyError):
     Survey-wide passes may skip such an image (with a warning) where a file that decodes
     but breaks the contract (wrong size, dtype, channels) is always an error.
     """
+
+
+#: Default limit on the pixels (width x height) an image or range-map file may declare,
+#: checked from its header before anything is decoded (``--max-pixels``): 100 megapixels
+#: already take 1.2 GB as float32 RGB.
+MAX_PIXELS = 100_000_000
+
+# A file's image data (PNG chunks, JPEG segments and scans, TIFF strips) may take at most
+# this much beyond twice their decoded size: more is no image data. Refused, never read.
+_DATA_SLACK = 64 << 20
 
 
 @dataclass(frozen=True)
@@ -65,11 +108,17 @@ class ImageOptions:
     srgb : bool or None
         True: the files are sRGB-encoded, linearise them on read; False: they hold linear
         values. None (default): detected per file (:func:`image_encoding`).
+    max_pixels : int or float
+        Most pixels (width x height) an image file may declare, :data:`MAX_PIXELS` by
+        default; a file declaring more is refused from its header, before decoding.
     """
 
     bit_depth: int | None = None
     bayer: str | None = None
     srgb: bool | None = None
+    # A limit, not a parameter of the result: kept out of repr(), which job fingerprints
+    # use, so resuming a job with another --max-pixels is still the same job.
+    max_pixels: float = field(default=MAX_PIXELS, repr=False)
 
     def __post_init__(self) -> None:
         if self.bit_depth is not None and not 8 <= int(self.bit_depth) <= 16:
@@ -78,6 +127,30 @@ class ImageOptions:
             raise ValueError(
                 f"bayer must be one of {', '.join(BAYER_PATTERNS)}, got {self.bayer!r}"
             )
+        _check_limit(self.max_pixels)
+
+
+def _check_limit(max_pixels: object) -> float:
+    if isinstance(max_pixels, bool) or not isinstance(max_pixels, (int, float)) \
+            or not math.isfinite(max_pixels) or max_pixels < 1:
+        raise ValueError(f"max_pixels must be a number >= 1, got {max_pixels!r}")
+    return float(max_pixels)
+
+
+def _count(value: float) -> str:
+    """``1.6e9``, ``1e8``: a pixel count as the message and the flag write it."""
+    mantissa, _, exponent = f"{value:.3g}".partition("e")
+    return f"{mantissa}e{int(exponent)}" if exponent else mantissa
+
+
+def _check_pixels(path: Path, width: int, height: int, max_pixels: float,
+                  depth: int = 1) -> None:
+    """Refuse a file whose header declares more than ``max_pixels`` pixels."""
+    pixels = width * height * depth
+    if pixels > max_pixels:
+        size = f"{width}x{height}" + (f"x{depth}" if depth > 1 else "")
+        raise SurveyError(f"{path}: declares {size} pixels ({_count(pixels)}), more than "
+                          f"--max-pixels {_count(max_pixels)}")
 
 
 def _cv2():
@@ -86,47 +159,102 @@ def _cv2():
     return cv2
 
 
-def _decode(path: Path) -> np.ndarray:
-    """Decode an image file to its stored array (RGB order for colour data)."""
+def _decode(path: Path, max_pixels: float = MAX_PIXELS) -> np.ndarray:
+    """Decode an image file to its stored array (RGB order for colour data).
+
+    The header is checked first (declared size against ``max_pixels``, the end marker's
+    place); only the bytes up to the end marker are mapped and decoded, so neither a huge
+    declared size nor a huge file costs memory. PNG grey+alpha comes back as 2 channels.
+    """
+    from seacolour.survey.headers import HeaderError, jpeg_layout, png_layout
+
     suffix = path.suffix.lower()
     if suffix not in IMAGE_SUFFIXES:
         raise SurveyError(f"{path}: unsupported image format {suffix!r} "
                           f"(supported: {', '.join(IMAGE_SUFFIXES)})")
+    kind = "PNG" if suffix == ".png" else "TIFF" if suffix in (".tif", ".tiff") else "JPEG"
     try:
-        data = path.read_bytes()
+        f = open(path, "rb")  # noqa: SIM115 - closed below, after the mapped decode
     except OSError as exc:
         raise UnreadableFileError(f"{path}: cannot read file ({exc.strerror or exc})") from None
-    if not data:
-        raise UnreadableFileError(f"{path}: file is empty")
-    if suffix in (".tif", ".tiff"):
-        return _decode_tiff(path)
-    if suffix == ".png" and not _png_complete(data):
-        raise UnreadableFileError(f"{path}: corrupt or truncated PNG")
-    if suffix in (".jpg", ".jpeg") and not data.rstrip(b"\0").endswith(b"\xff\xd9"):
-        raise UnreadableFileError(f"{path}: corrupt or truncated JPEG")
-    cv2 = _cv2()
-    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if arr is None:
-        raise UnreadableFileError(f"{path}: corrupt or unreadable {suffix[1:].upper()} file")
-    if arr.ndim == 3 and arr.shape[2] in (3, 4):
+    with f:
+        size = os.fstat(f.fileno()).st_size
+        if size == 0:
+            raise UnreadableFileError(f"{path}: file is empty")
+        if kind == "TIFF":
+            return _decode_tiff(path, max_pixels)
+        layout_of = png_layout if kind == "PNG" else jpeg_layout
+        try:
+            declared = layout_of(f, size, to_end=False)
+            _check_pixels(path, declared.width, declared.height, max_pixels)
+            layout = layout_of(f, size)
+        except (HeaderError, OSError):
+            raise UnreadableFileError(f"{path}: corrupt or truncated {kind}") from None
+        if layout.end > 2 * layout.raw_bytes + _DATA_SLACK:
+            raise UnreadableFileError(f"{path}: corrupt {kind}: {layout.end} bytes of data "
+                                      f"for {layout.width}x{layout.height} pixels")
+        arr = _decode_mapped(path, f, layout.end, kind)
+    if arr.shape[:2] != (layout.height, layout.width):
+        raise UnreadableFileError(f"{path}: corrupt or unreadable {kind} file")
+    if layout.grey and arr.ndim == 3 and arr.shape[2] == 4:
+        # OpenCV expands grey+alpha (and grey with a transparent colour) to BGRA: keep
+        # what is stored, grey (+ alpha), so that it is never taken for RGB
+        arr = arr[..., [0, 3]] if layout.channels == 2 else arr[..., 0]
+    elif arr.ndim == 3 and arr.shape[2] in (3, 4):
         arr = arr[..., 2::-1] if arr.shape[2] == 3 else arr[..., [2, 1, 0, 3]]
     return arr
 
 
-def _png_complete(data: bytes) -> bool:
-    # libpng would print to stderr and OpenCV may return a partly decoded image: check the
-    # signature and that the stream ends with an IEND chunk instead.
-    return data[:8] == b"\x89PNG\r\n\x1a\n" and data[-12:-4] == b"\0\0\0\0IEND"
+def _decode_mapped(path: Path, f, length: int, kind: str) -> np.ndarray:
+    """Decode the first ``length`` bytes of an open PNG or JPEG file, memory-mapped."""
+    cv2 = _cv2()
+    try:
+        source = mmap.mmap(f.fileno(), length, access=mmap.ACCESS_READ)
+    except (OSError, ValueError):
+        # Not mappable (some network and FUSE file systems): read the same bytes, which
+        # the caller has bounded by the declared pixels.
+        try:
+            f.seek(0)
+            source = f.read(length)
+        except OSError as exc:
+            raise UnreadableFileError(f"{path}: cannot read file ({exc.strerror or exc})"
+                                      ) from None
+    try:
+        buffer = np.frombuffer(source, np.uint8)
+        try:
+            arr = cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED)
+        finally:
+            del buffer  # a map cannot close while an array still points into it
+    finally:
+        if isinstance(source, mmap.mmap):
+            source.close()
+    if arr is None:
+        raise UnreadableFileError(f"{path}: corrupt or unreadable {kind} file")
+    return arr
 
 
-def _decode_tiff(path: Path) -> np.ndarray:
+def _decode_tiff(path: Path, max_pixels: float = MAX_PIXELS) -> np.ndarray:
     import tifffile
 
     try:
         with tifffile.TiffFile(path) as tif:
             page = tif.pages[0]
+            width, height = int(page.imagewidth), int(page.imagelength)
+            _check_pixels(path, width, height, max_pixels, int(page.imagedepth or 1))
+            samples = int(page.samplesperpixel)
+            if samples > 4:
+                raise SurveyError(f"{path}: unsupported channel count ({samples} samples "
+                                  "per pixel); expected RGB, RGBA or one channel")
+            # Strip/tile byte counts point anywhere in the file: more than the pixels can
+            # take is no image data, and would be read into memory whole.
+            stored = sum(int(n) for n in page.databytecounts)
+            if stored > 2 * int(page.nbytes) + _DATA_SLACK:
+                raise UnreadableFileError(f"{path}: corrupt TIFF: {stored} bytes of strips "
+                                          f"for {width}x{height} pixels")
             arr = np.asarray(page.asarray())
             separate = page.planarconfig == tifffile.PLANARCONFIG.SEPARATE
+    except SurveyError:
+        raise
     except Exception as exc:  # tifffile raises many types for broken files
         raise UnreadableFileError(f"{path}: corrupt or unreadable TIFF ({exc})") from None
     # Planar ("separate") colour TIFFs store one plane per channel: samples come first.
@@ -135,15 +263,38 @@ def _decode_tiff(path: Path) -> np.ndarray:
     return arr
 
 
+def read_tiff(path: str | os.PathLike, max_pixels: float = MAX_PIXELS) -> np.ndarray:
+    """The first page of a TIFF as stored (any dtype and channels), its header checked first.
+
+    For TIFF data that are neither images nor range maps (e.g. a simulator's albedo truth):
+    the same size limit and error messages as :func:`read_image`.
+
+    Raises
+    ------
+    SurveyError
+        For a missing, corrupt or truncated file, or one declaring more than ``max_pixels``.
+    """
+    path = Path(path)
+    max_pixels = _check_limit(max_pixels)
+    if not path.is_file():
+        raise UnreadableFileError(f"{path}: no such file")
+    return _decode_tiff(path, max_pixels)
+
+
 def read_image(path: str | os.PathLike, options: ImageOptions | None = None) -> np.ndarray:
     """Read a survey image as linear RGB ``float32`` in [0, 1].
+
+    Pixels are read as stored: an EXIF Orientation tag is not applied (SfM tools such as
+    COLMAP ignore it too, so poses, range maps and images agree); a logged warning says so,
+    once per folder.
 
     Parameters
     ----------
     path : path-like
         A ``.png``, ``.tif``/``.tiff`` or ``.jpg``/``.jpeg`` file.
     options : ImageOptions, optional
-        Bit depth, Bayer pattern and transfer function (see the module docstring).
+        Bit depth, Bayer pattern, transfer function and pixel limit (see the module
+        docstring).
 
     Returns
     -------
@@ -153,14 +304,19 @@ def read_image(path: str | os.PathLike, options: ImageOptions | None = None) -> 
     Raises
     ------
     SurveyError
-        For an unreadable file, an unsupported dtype or channel count, or values that do not
-        fit the given bit depth; the message names the file.
+        For an unreadable file, one whose header declares more than ``options.max_pixels``
+        pixels, an unsupported dtype or channel count (grey and grey+alpha without a Bayer
+        pattern), or values that do not fit the given bit depth; the message names the file.
     """
     path = Path(path)
     options = options or ImageOptions()
-    arr = _decode(path)
+    arr = _decode(path, options.max_pixels)
     if arr.ndim == 3 and arr.shape[2] == 1:
         arr = arr[..., 0]
+    if arr.ndim == 3 and arr.shape[2] == 2:
+        raise SurveyError(f"{path}: unsupported channel count (array shape "
+                          f"{'x'.join(map(str, arr.shape))}): grey+alpha, refused like a "
+                          "grey image; expected RGB, RGBA or a single-channel Bayer mosaic")
     if arr.ndim == 2:
         if options.bayer is None:
             raise SurveyError(f"{path}: single-channel image; pass its Bayer pattern "
@@ -174,12 +330,46 @@ def read_image(path: str | os.PathLike, options: ImageOptions | None = None) -> 
         raise SurveyError(f"{path}: --bayer given but the image already has colour channels")
     rgb = arr[..., :3]
     out = _normalise(path, rgb, options.bit_depth)
+    meta = _metadata(path)
+    _warn_orientation(path, meta)
     srgb = options.srgb
     if srgb is None:
-        srgb = image_encoding(path, rgb.dtype) == "srgb"
+        srgb = _encoding(meta, rgb.dtype) == "srgb"
     if srgb:
         out = srgb_to_linear(out)
     return out
+
+
+def _metadata(path: Path):
+    """The file's metadata (:func:`seacolour.survey.encoding.read_metadata`) or None."""
+    from seacolour.survey.encoding import read_metadata
+
+    try:
+        return read_metadata(path)
+    except (OSError, ValueError):
+        return None
+
+
+def _encoding(meta, dtype: np.dtype) -> str:
+    from seacolour.survey.encoding import detect_encoding
+
+    return detect_encoding(meta, 8 if np.dtype(dtype) == np.uint8 else 16)[0]
+
+
+# Folders already warned about EXIF orientation: one warning per survey, not per image.
+_ORIENTATION_WARNED: set[str] = set()
+
+
+def _warn_orientation(path: Path, meta) -> None:
+    orientation = getattr(meta, "orientation", None)
+    if orientation in (None, 1):
+        return
+    folder = str(path.parent.absolute())
+    if folder in _ORIENTATION_WARNED:
+        return
+    _ORIENTATION_WARNED.add(folder)
+    log.warning("%s: EXIF orientation %d is ignored: images are read as stored, as SfM tools "
+                "(COLMAP) read them (one warning for %s)", path, orientation, path.parent)
 
 
 def image_encoding(path: str | os.PathLike, dtype: np.dtype | None = None) -> str:
@@ -190,16 +380,10 @@ def image_encoding(path: str | os.PathLike, dtype: np.dtype | None = None) -> st
     by its bit depth: 8-bit files are sRGB (what cameras and every viewer assume), 16-bit
     and float files linear (what raw converters and our simulator write).
     """
-    from seacolour.survey.encoding import detect_encoding, read_metadata
-
     path = Path(path)
     if dtype is None:
         dtype = _decode(path).dtype
-    try:
-        meta = read_metadata(path)
-    except (OSError, ValueError):
-        meta = None
-    return detect_encoding(meta, 8 if np.dtype(dtype) == np.uint8 else 16)[0]
+    return _encoding(_metadata(path), dtype)
 
 
 def _demosaic(path: Path, raw: np.ndarray, pattern: str) -> np.ndarray:
@@ -235,54 +419,43 @@ def _normalise(path: Path, arr: np.ndarray, bit_depth: int | None) -> np.ndarray
 
 def image_size(path: str | os.PathLike) -> tuple[int, int] | None:
     """``(width, height)`` of an image from its header; None if it cannot be told cheaply."""
+    from seacolour.survey.headers import jpeg_layout, png_layout
+
     path = Path(path)
     suffix = path.suffix.lower()
     try:
-        if suffix == ".png":
+        if suffix in (".png", ".jpg", ".jpeg"):
             with open(path, "rb") as f:
-                head = f.read(24)
-            if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-                return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-        elif suffix in (".tif", ".tiff"):
+                layout = (png_layout if suffix == ".png" else jpeg_layout)(
+                    f, os.fstat(f.fileno()).st_size, to_end=False)
+            return layout.width, layout.height
+        if suffix in (".tif", ".tiff"):
             import tifffile
 
             with tifffile.TiffFile(path) as tif:
                 page = tif.pages[0]
                 return int(page.imagewidth), int(page.imagelength)
-        elif suffix in (".jpg", ".jpeg"):
-            return _jpeg_size(path.read_bytes())
     except Exception:  # unreadable here: the image reader will report it properly
         return None
     return None
 
 
-def _jpeg_size(data: bytes) -> tuple[int, int] | None:
-    i = 2
-    while i + 9 < len(data):
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
-            continue
-        length = int.from_bytes(data[i + 2:i + 4], "big")
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7],
-                                                                             "big")
-        i += 2 + length
-    return None
-
-
 def range_size(path: str | os.PathLike) -> tuple[int, int] | None:
     """``(width, height)`` of a range map from its header; None if it cannot be told cheaply."""
+    from seacolour.survey.headers import npy_layout
+
     path = Path(path)
     suffix = path.suffix.lower()
     try:
         if suffix in (".tif", ".tiff"):
             return image_size(path)
         if suffix == ".npy":
-            shape = np.load(path, mmap_mode="r", allow_pickle=False).shape
-            return (int(shape[1]), int(shape[0])) if len(shape) >= 2 else None
+            with open(path, "rb") as f:
+                shape, _ = npy_layout(f)
+            return (shape[1], shape[0]) if len(shape) >= 2 else None
+        if suffix == ".exr":
+            width, height, _ = _exr_header(path)
+            return width, height
     except Exception:  # unreadable here: read_range will report it properly
         return None
     return None
@@ -304,13 +477,16 @@ def srgb_to_linear(values: np.ndarray) -> np.ndarray:
     return np.where(v <= 0.04045, low, high).astype(np.float32)
 
 
-def read_range(path: str | os.PathLike) -> np.ndarray:
+def read_range(path: str | os.PathLike, max_pixels: float = MAX_PIXELS) -> np.ndarray:
     """Read a range map as ``float32`` metres, unknown pixels as NaN.
 
     Parameters
     ----------
     path : path-like
         A ``.tif``/``.tiff``, ``.npy`` or ``.exr`` file holding one float channel.
+    max_pixels : int or float
+        Most pixels the file may declare (:data:`MAX_PIXELS`; the images' ``--max-pixels``
+        where read with an image); checked from the header, before reading the data.
 
     Returns
     -------
@@ -320,9 +496,11 @@ def read_range(path: str | os.PathLike) -> np.ndarray:
     Raises
     ------
     SurveyError
-        For an unreadable file, a non-float dtype, more than one channel, or negative ranges.
+        For an unreadable file, one declaring more than ``max_pixels`` pixels, a non-float
+        dtype, more than one channel, or negative ranges.
     """
     path = Path(path)
+    max_pixels = _check_limit(max_pixels)
     suffix = path.suffix.lower()
     if suffix not in RANGE_SUFFIXES:
         raise SurveyError(f"{path}: unsupported range-map format {suffix!r} "
@@ -330,14 +508,11 @@ def read_range(path: str | os.PathLike) -> np.ndarray:
     if not path.is_file():
         raise SurveyError(f"{path}: no such file")
     if suffix in (".tif", ".tiff"):
-        arr = _decode_tiff(path)
+        arr = _decode_tiff(path, max_pixels)
     elif suffix == ".npy":
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except Exception as exc:  # ValueError, EOFError, UnpicklingError, ...
-            raise UnreadableFileError(f"{path}: corrupt or unreadable .npy file ({exc})") from None
+        arr = _read_npy(path, max_pixels)
     else:
-        arr = _read_exr(path)
+        arr = _read_exr(path, max_pixels)
     if arr.ndim == 3 and arr.shape[2] == 1:
         arr = arr[..., 0]
     if arr.ndim != 2:
@@ -353,9 +528,60 @@ def read_range(path: str | os.PathLike) -> np.ndarray:
     return out
 
 
-def _read_exr(path: Path) -> np.ndarray:
+def _read_npy(path: Path, max_pixels: float) -> np.ndarray:
+    """A ``.npy`` range map, its header checked before the data are allocated and read."""
+    from seacolour.survey.headers import HeaderError, npy_layout
+
+    try:
+        with open(path, "rb") as f:
+            shape, dtype = npy_layout(f)
+            if len(shape) >= 2:
+                _check_pixels(path, shape[1], shape[0], max_pixels)
+            if not (len(shape) == 2 or len(shape) == 3 and shape[2] == 1):
+                raise SurveyError(f"{path}: range map must have one channel, got array shape "
+                                  f"{'x'.join(map(str, shape))}")
+            if dtype.kind != "f":
+                raise SurveyError(f"{path}: range map must hold float metres, got dtype "
+                                  f"{dtype}")
+            f.seek(0)
+            # Reads exactly the declared bytes from the file (no whole-file read).
+            return np.lib.format.read_array(f, allow_pickle=False)
+    except SurveyError:
+        raise
+    except OSError as exc:
+        raise UnreadableFileError(f"{path}: cannot read file ({exc.strerror or exc})") from None
+    except (HeaderError, Exception) as exc:  # ValueError, EOFError from damaged data
+        raise UnreadableFileError(f"{path}: corrupt or unreadable .npy file ({exc})") from None
+
+
+def _exr_header(path: Path) -> tuple[int, int, list[str]]:
+    """``(width, height, channel names)`` of a single-part EXR, from its header alone."""
     import OpenEXR
 
+    try:
+        with OpenEXR.File(str(path), header_only=True) as exr:
+            parts = [(p.header["dataWindow"], [c.name for c in p.header["channels"]])
+                     for p in exr.parts]
+    except Exception as exc:
+        raise UnreadableFileError(f"{path}: corrupt or unreadable EXR file ({exc})") from None
+    if len(parts) != 1:
+        raise SurveyError(f"{path}: EXR has {len(parts)} parts; expected one")
+    (low, high), names = parts[0]
+    return int(high[0]) - int(low[0]) + 1, int(high[1]) - int(low[1]) + 1, names
+
+
+# Channels an EXR range map may have (RGBA and a depth, say): the reader decodes them all.
+_EXR_MAX_CHANNELS = 8
+
+
+def _read_exr(path: Path, max_pixels: float = MAX_PIXELS) -> np.ndarray:
+    import OpenEXR
+
+    width, height, names = _exr_header(path)
+    _check_pixels(path, width, height, max_pixels)
+    if len(names) > _EXR_MAX_CHANNELS:
+        raise SurveyError(f"{path}: EXR has {len(names)} channels; expected one, or one "
+                          "named Z, R or Y")
     try:
         with OpenEXR.File(str(path)) as exr:
             channels = exr.channels()
@@ -370,17 +596,44 @@ def _read_exr(path: Path) -> np.ndarray:
     raise SurveyError(f"{path}: EXR has channels {names}; expected one, or one named Z, R or Y")
 
 
+#: Prefix of the temporary files the writers make (and only they): resuming a job removes
+#: the ones an interrupted write left, and never a user's own ``.notes.tmp.txt``.
+TEMP_PREFIX = ".seacolour-tmp-"
+
+
 def _atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
-    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it to ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}",
-                                    dir=path.parent)
+    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it to ``path``.
+
+    The temporary is ``.seacolour-tmp-<stem>.<random><suffix>`` (:data:`TEMP_PREFIX`; the
+    suffix kept, writers pick the format by it). A failing write leaves neither it nor a
+    partial ``path``; an ``OSError`` is raised again as :class:`WriteError` naming ``path``
+    ("No space left on device" alone does not say where).
+    """
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        blocker = next((p for p in (path.parent, *path.parent.parents)
+                        if p.exists() and not p.is_dir()), path.parent)
+        raise WriteError(errno.ENOTDIR, f"{blocker}: exists and is not a folder") from None
+    except OSError as exc:
+        raise WriteError(exc.errno, f"{path.parent}: cannot create folder "
+                                    f"({exc.strerror or exc})") from None
+    try:
+        fd, tmp_name = tempfile.mkstemp(prefix=f"{TEMP_PREFIX}{path.stem}.",
+                                        suffix=path.suffix, dir=path.parent)
+    except OSError as exc:
+        raise WriteError(exc.errno, f"{path}: cannot write ({exc.strerror or exc})") from None
     os.close(fd)
     tmp = Path(tmp_name)
     try:
         write(tmp)
         os.chmod(tmp, 0o644)  # mkstemp makes it 0600; outputs are meant to be shared
         os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if isinstance(exc, WriteError):
+            raise
+        raise WriteError(exc.errno, f"{path}: cannot write ({exc.strerror or exc})") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
