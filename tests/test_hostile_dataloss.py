@@ -209,6 +209,22 @@ def test_a_locked_folder_refuses_correct_fit_and_ranges(work):
     assert len(pngs(out)) == 6 and not (out / LOCK_NAME).exists()
 
 
+def test_a_locked_folder_refuses_consistency_and_texture(work):
+    s = work / "survey"
+    maps, models = work / "maps", work / "models"
+    holder, other = _hold(maps, "consistency"), _hold(models, "texture")
+    try:
+        refused(work, ["consistency", s, "--images", s / "images", "--out", maps],
+                f"{maps}: in use by another seacolour job (pid {holder.pid}, consistency")
+        refused(work, ["texture", s, "--images", s / "images", "--out", models / "m.ply"],
+                f"{models}: in use by another seacolour job (pid {other.pid}, texture")
+    finally:
+        _release(holder)
+        _release(other)
+    assert cli("texture", s, "--images", s / "images", "--out", models / "m.ply").exit_code == 0
+    assert (models / "m.ply").is_file() and not (models / LOCK_NAME).exists()
+
+
 def test_a_killed_holder_leaves_no_lock(work):
     out = work / "out"
     holder = _hold(out, "correct")

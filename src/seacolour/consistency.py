@@ -71,7 +71,7 @@ from pathlib import Path
 import numpy as np
 
 from seacolour.evaluate import RANGE_TOLERANCE, PointStats, sample_bilinear
-from seacolour.guard import check_output_folder, check_outputs
+from seacolour.guard import check_output_folder, check_outputs, output_lock
 from seacolour.progress import Progress
 from seacolour.sfm.model import View
 from seacolour.survey.io import ImageOptions, SurveyError, write_bytes_atomic
@@ -665,116 +665,120 @@ def consistency_survey(survey: str | os.PathLike,
     check_output_folder(out_dir)
     check_outputs([out_dir, *outputs], root, inputs=[*sets.values(), mesh_path],
                   what="consistency maps")
-    vertices, faces = read_mesh(mesh_path)
-    grid = VertexMap.of(vertices, int(map_cells))
+    # One job per output folder; the outputs checked again under the lock (another job
+    # may have written them since).
+    with output_lock(out_dir, "consistency"):
+        check_new_files(outputs, overwrite)
+        vertices, faces = read_mesh(mesh_path)
+        grid = VertexMap.of(vertices, int(map_cells))
 
-    metrics = dict(metrics or {})
-    per_set = {name: len(s.views) for name, s in opened.items()}
-    total = sum(n * (2 if evaluate and name not in metrics else 1)
-                for name, n in per_set.items())
-    offset = 0
+        metrics = dict(metrics or {})
+        per_set = {name: len(s.views) for name, s in opened.items()}
+        total = sum(n * (2 if evaluate and name not in metrics else 1)
+                    for name, n in per_set.items())
+        offset = 0
 
-    def bar(n: int):
-        start = offset
+        def bar(n: int):
+            start = offset
 
-        def report(done: int, of: int) -> None:
-            if progress is not None:
-                progress(start + min(n, round(done * n / max(of, 1))), total)
-        return report
+            def report(done: int, of: int) -> None:
+                if progress is not None:
+                    progress(start + min(n, round(done * n / max(of, 1))), total)
+            return report
 
-    results: dict[str, SetConsistency] = {}
-    for name, image_set in opened.items():
-        stats, used = vertex_stats(vertices, image_set.views, image_set,
-                                   progress=bar(per_set[name]))
-        offset += per_set[name]
-        variance = vertex_variance(stats)
-        counted = stats.count >= min_views
-        if not counted.any():
-            raise SurveyError(f"{image_set.images_dir}: no vertex of {mesh_path} was seen by "
-                              f"at least {min_views} of the {used} images")
-        summary: dict = {
-            "images_dir": str(image_set.images_dir),
-            "images": used,
-            "mesh": meshes[name].name,
-            "vertices": len(vertices),
-            "vertices_seen": int(np.count_nonzero(stats.count > 0)),
-            "vertices_min_views": int(counted.sum()),
-            "mean_variance": float(np.mean(variance[counted])),
-            "median_variance": float(np.median(variance[counted])),
-            "mean_views": float(np.mean(stats.count[counted])),
-        }
-        metric = metrics.get(name)
-        if metric is None and evaluate:
-            metric = evaluate_survey(survey, image_set.images_dir, options=image_set.options,
-                                     progress=bar(per_set[name]), min_views=min_views)
+        results: dict[str, SetConsistency] = {}
+        for name, image_set in opened.items():
+            stats, used = vertex_stats(vertices, image_set.views, image_set,
+                                       progress=bar(per_set[name]))
             offset += per_set[name]
-        if metric is not None:
-            summary["inconsistency_index"] = metric["inconsistency_index"]
-            summary["evaluate_points"] = metric.get("points")
-        results[name] = SetConsistency(
-            name, image_set.images_dir, used, stats, grid.mean(variance, counted),
-            grid.mean(stats.count.astype(np.float64)), meshes[name], summary)
+            variance = vertex_variance(stats)
+            counted = stats.count >= min_views
+            if not counted.any():
+                raise SurveyError(f"{image_set.images_dir}: no vertex of {mesh_path} was seen by "
+                                  f"at least {min_views} of the {used} images")
+            summary: dict = {
+                "images_dir": str(image_set.images_dir),
+                "images": used,
+                "mesh": meshes[name].name,
+                "vertices": len(vertices),
+                "vertices_seen": int(np.count_nonzero(stats.count > 0)),
+                "vertices_min_views": int(counted.sum()),
+                "mean_variance": float(np.mean(variance[counted])),
+                "median_variance": float(np.median(variance[counted])),
+                "mean_views": float(np.mean(stats.count[counted])),
+            }
+            metric = metrics.get(name)
+            if metric is None and evaluate:
+                metric = evaluate_survey(survey, image_set.images_dir, options=image_set.options,
+                                         progress=bar(per_set[name]), min_views=min_views)
+                offset += per_set[name]
+            if metric is not None:
+                summary["inconsistency_index"] = metric["inconsistency_index"]
+                summary["evaluate_points"] = metric.get("points")
+            results[name] = SetConsistency(
+                name, image_set.images_dir, used, stats, grid.mean(variance, counted),
+                grid.mean(stats.count.astype(np.float64)), meshes[name], summary)
 
-    result = ConsistencyResult(out_dir, results, grid, int(min_views))
-    for name, item in results.items():
-        item.summary["map_cells"] = int(np.isfinite(item.cell_variance).sum())
-        item.summary["cells_lower_than"] = {
-            other: _finite(result.fraction_lower(name, other)) for other in results
-            if other != name}
+        result = ConsistencyResult(out_dir, results, grid, int(min_views))
+        for name, item in results.items():
+            item.summary["map_cells"] = int(np.isfinite(item.cell_variance).sum())
+            item.summary["cells_lower_than"] = {
+                other: _finite(result.fraction_lower(name, other)) for other in results
+                if other != name}
 
-    regions = compare_regions(vertices, {name: r.stats for name, r in results.items()},
-                              _region_cells(map_cells), int(min_views))
-    # The relative variance needs a texture variance per region, so its map has regions of
-    # 4 x 4 map cells (on a survey mesh, tens to hundreds of vertices each).
-    relative_grid = VertexMap.of(vertices, max(2, int(map_cells) // 4))
-    relative = {name: region_variance(relative_grid, r.stats, int(min_views))[1]
-                for name, r in results.items()}
-    for name, item in results.items():
-        values = relative[name][np.isfinite(relative[name])]
-        item.summary["median_relative_variance"] = (float(np.median(values)) if values.size
-                                                    else None)
+        regions = compare_regions(vertices, {name: r.stats for name, r in results.items()},
+                                  _region_cells(map_cells), int(min_views))
+        # The relative variance needs a texture variance per region, so its map has regions of
+        # 4 x 4 map cells (on a survey mesh, tens to hundreds of vertices each).
+        relative_grid = VertexMap.of(vertices, max(2, int(map_cells) // 4))
+        relative = {name: region_variance(relative_grid, r.stats, int(min_views))[1]
+                    for name, r in results.items()}
+        for name, item in results.items():
+            values = relative[name][np.isfinite(relative[name])]
+            item.summary["median_relative_variance"] = (float(np.median(values)) if values.size
+                                                        else None)
 
-    # One colour scale for every panel and mesh: a high percentile, so that the few sharp
-    # peaks (registration errors, occlusion edges) do not wash the maps out.
-    cells = np.concatenate([np.sqrt(r.cell_variance[np.isfinite(r.cell_variance)])
-                            for r in results.values()])
-    vmax = float(np.percentile(cells, 99)) if cells.size else 1.0
-    vmax = vmax if vmax > 0 else 1.0
+        # One colour scale for every panel and mesh: a high percentile, so that the few sharp
+        # peaks (registration errors, occlusion edges) do not wash the maps out.
+        cells = np.concatenate([np.sqrt(r.cell_variance[np.isfinite(r.cell_variance)])
+                                for r in results.values()])
+        vmax = float(np.percentile(cells, 99)) if cells.size else 1.0
+        vmax = vmax if vmax > 0 else 1.0
 
-    for name, item in results.items():
-        result.files[f"mesh:{name}"] = write_bytes_atomic(
-            meshes[name], _mesh_ply(vertices, faces, item.variance, item.views, vmax))
-    result.files["map"] = write_bytes_atomic(
-        out_dir / MAP_NAME, _std_map_png(list(results.values()), grid, vmax, int(min_views)))
-    first = next(iter(results.values()))
-    if all(np.array_equal(r.views, first.views) for r in results.values()):
-        panels = [("all sets", first.cell_views)]
-    else:
-        panels = [(name, r.cell_views) for name, r in results.items()]
-    result.files["views_map"] = write_bytes_atomic(out_dir / VIEWS_MAP_NAME,
-                                                   _views_map_png(panels, grid))
-    result.files["relative_map"] = write_bytes_atomic(
-        out_dir / RELATIVE_MAP_NAME, _relative_map_png(list(relative.items()), relative_grid))
-    result.files["regions"] = write_bytes_atomic(out_dir / REGIONS_NAME,
-                                                 _regions_png(regions, list(results)))
-    result.summary = {
-        "survey": str(root.root),
-        "mesh": str(mesh_path),
-        "min_views": int(min_views),
-        "variance": "per vertex: mean over R, G, B of the variance (ddof=1) across the "
-                    "images that see it, normalised intensity units squared",
-        "map": {"cell_size": grid.cell_size, "shape": list(grid.shape),
-                "extent": list(grid.extent), "std_colour_max": vmax,
-                "cell_value": "sqrt(mean variance of the cell's vertices)"},
-        "relative_map": {"cell_size": relative_grid.cell_size,
-                         "shape": list(relative_grid.shape),
-                         "cell_value": "mean over R, G, B of the mean variance across views "
-                                       "of the region's vertices over the variance of their "
-                                       "mean intensities"},
-        "sets": {name: r.summary for name, r in results.items()},
-        "regions": regions,
-    }
-    result.files["json"] = write_bytes_atomic(
-        out_dir / JSON_NAME,
-        (json.dumps(result.summary, indent=2, allow_nan=False) + "\n").encode())
-    return result
+        for name, item in results.items():
+            result.files[f"mesh:{name}"] = write_bytes_atomic(
+                meshes[name], _mesh_ply(vertices, faces, item.variance, item.views, vmax))
+        result.files["map"] = write_bytes_atomic(
+            out_dir / MAP_NAME, _std_map_png(list(results.values()), grid, vmax, int(min_views)))
+        first = next(iter(results.values()))
+        if all(np.array_equal(r.views, first.views) for r in results.values()):
+            panels = [("all sets", first.cell_views)]
+        else:
+            panels = [(name, r.cell_views) for name, r in results.items()]
+        result.files["views_map"] = write_bytes_atomic(out_dir / VIEWS_MAP_NAME,
+                                                       _views_map_png(panels, grid))
+        result.files["relative_map"] = write_bytes_atomic(
+            out_dir / RELATIVE_MAP_NAME, _relative_map_png(list(relative.items()), relative_grid))
+        result.files["regions"] = write_bytes_atomic(out_dir / REGIONS_NAME,
+                                                     _regions_png(regions, list(results)))
+        result.summary = {
+            "survey": str(root.root),
+            "mesh": str(mesh_path),
+            "min_views": int(min_views),
+            "variance": "per vertex: mean over R, G, B of the variance (ddof=1) across the "
+                        "images that see it, normalised intensity units squared",
+            "map": {"cell_size": grid.cell_size, "shape": list(grid.shape),
+                    "extent": list(grid.extent), "std_colour_max": vmax,
+                    "cell_value": "sqrt(mean variance of the cell's vertices)"},
+            "relative_map": {"cell_size": relative_grid.cell_size,
+                             "shape": list(relative_grid.shape),
+                             "cell_value": "mean over R, G, B of the mean variance across views "
+                                           "of the region's vertices over the variance of their "
+                                           "mean intensities"},
+            "sets": {name: r.summary for name, r in results.items()},
+            "regions": regions,
+        }
+        result.files["json"] = write_bytes_atomic(
+            out_dir / JSON_NAME,
+            (json.dumps(result.summary, indent=2, allow_nan=False) + "\n").encode())
+        return result

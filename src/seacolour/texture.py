@@ -1131,58 +1131,62 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
         raise SurveyError(f"{image_set.survey.root}: no mesh.ply or mesh.obj; pass a mesh "
                           "to texture")
     # Never over the survey's inputs (its mesh.ply above all), the images or the mesh read.
-    from seacolour.guard import check_output_folder, check_outputs
+    from seacolour.guard import check_output_folder, check_outputs, output_lock
 
     check_output_folder(out.parent)
     check_outputs(files, image_set.survey, inputs=[images_dir, mesh_path],
                   what="a textured model")
-    vertices, faces = read_mesh(mesh_path)
-    area = _surface_area(vertices, faces)
-    if not area > 0:
-        raise SurveyError(f"{mesh_path}: mesh has zero surface area")
+    # One job per output folder; the outputs checked again under the lock (another job
+    # may have written them since).
+    with output_lock(out.parent, "texture"):
+        check_new_files(files, overwrite)
+        vertices, faces = read_mesh(mesh_path)
+        area = _surface_area(vertices, faces)
+        if not area > 0:
+            raise SurveyError(f"{mesh_path}: mesh has zero surface area")
 
-    if out.suffix.lower() == ".ply":
-        colours = vertex_colours(vertices, faces, views, image_set, max_views=max_views,
-                                 progress=progress, scheduler=scheduler)
+        if out.suffix.lower() == ".ply":
+            colours = vertex_colours(vertices, faces, views, image_set, max_views=max_views,
+                                     progress=progress, scheduler=scheduler)
+            _require_seen(colours, image_set, mesh_path)
+            note = (f"seacolour texture: {colours.unseen} of {len(colours)} vertices seen by no "
+                    f"image (black); {colours.images} images")
+            write_bytes_atomic(out, _ply_bytes(vertices, faces, colours.to_uint8(), note))
+            return TextureResult(out, (out,), "vertex", len(colours), colours.unseen,
+                                 colours.images)
+
+        density = _texels_per_unit(views, image_set.load_ranges, area, texture_size)
+        try:
+            atlas = build_atlas(vertices, faces, texels_per_unit=density)
+        except ValueError as exc:
+            raise SurveyError(f"{mesh_path}: {exc}") from None
+        flat, points, face = atlas.texel_points()
+        normals = vertex_normals(vertices, faces)
+        bary = atlas.texel_bary.reshape(-1, 3)[flat]
+        corners = atlas.source[atlas.faces[face]]
+        texel_normals = sum(bary[:, k:k + 1] * normals[corners[:, k]] for k in range(3))
+        colours = point_colours(points, texel_normals, views, image_set, max_views=max_views,
+                                progress=progress, scheduler=scheduler)
         _require_seen(colours, image_set, mesh_path)
-        note = (f"seacolour texture: {colours.unseen} of {len(colours)} vertices seen by no "
-                f"image (black); {colours.images} images")
-        write_bytes_atomic(out, _ply_bytes(vertices, faces, colours.to_uint8(), note))
-        return TextureResult(out, (out,), "vertex", len(colours), colours.unseen,
-                             colours.images)
-
-    density = _texels_per_unit(views, image_set.load_ranges, area, texture_size)
-    try:
-        atlas = build_atlas(vertices, faces, texels_per_unit=density)
-    except ValueError as exc:
-        raise SurveyError(f"{mesh_path}: {exc}") from None
-    flat, points, face = atlas.texel_points()
-    normals = vertex_normals(vertices, faces)
-    bary = atlas.texel_bary.reshape(-1, 3)[flat]
-    corners = atlas.source[atlas.faces[face]]
-    texel_normals = sum(bary[:, k:k + 1] * normals[corners[:, k]] for k in range(3))
-    colours = point_colours(points, texel_normals, views, image_set, max_views=max_views,
-                            progress=progress, scheduler=scheduler)
-    _require_seen(colours, image_set, mesh_path)
-    texture = np.zeros((atlas.height * atlas.width, 3), np.float32)
-    texture[flat] = colours.colours
-    mask = np.zeros(atlas.height * atlas.width, bool)
-    mask[flat] = True
-    texture = _fill_gutter(texture.reshape(atlas.height, atlas.width, 3),
-                           mask.reshape(atlas.height, atlas.width))
-    texture8 = np.round(np.clip(texture, 0.0, 1.0) * 255.0).astype(np.uint8)
-    if out.suffix.lower() == ".obj":
-        obj, mtl, png = files
-        write_bytes_atomic(png, _encode_png(texture8))
-        write_bytes_atomic(mtl, _mtl_text(png.name))
-        note = (f"seacolour texture: {colours.unseen} of {len(colours)} texels seen by no "
-                f"image (black); {colours.images} images")
-        write_bytes_atomic(obj, _obj_text(atlas.vertices, atlas.texcoords, atlas.faces,
-                                          mtl.name, note))
-    else:
-        write_bytes_atomic(out, _glb_bytes(atlas, texture8))
-    return TextureResult(out, tuple(files), "atlas", len(colours), colours.unseen,
-                         colours.images, (atlas.width, atlas.height))
+        texture = np.zeros((atlas.height * atlas.width, 3), np.float32)
+        texture[flat] = colours.colours
+        mask = np.zeros(atlas.height * atlas.width, bool)
+        mask[flat] = True
+        texture = _fill_gutter(texture.reshape(atlas.height, atlas.width, 3),
+                               mask.reshape(atlas.height, atlas.width))
+        texture8 = np.round(np.clip(texture, 0.0, 1.0) * 255.0).astype(np.uint8)
+        if out.suffix.lower() == ".obj":
+            obj, mtl, png = files
+            write_bytes_atomic(png, _encode_png(texture8))
+            write_bytes_atomic(mtl, _mtl_text(png.name))
+            note = (f"seacolour texture: {colours.unseen} of {len(colours)} texels seen by no "
+                    f"image (black); {colours.images} images")
+            write_bytes_atomic(obj, _obj_text(atlas.vertices, atlas.texcoords, atlas.faces,
+                                              mtl.name, note))
+        else:
+            write_bytes_atomic(out, _glb_bytes(atlas, texture8))
+        return TextureResult(out, tuple(files), "atlas", len(colours), colours.unseen,
+                             colours.images, (atlas.width, atlas.height))
 
 
 def texture_survey(survey: str | os.PathLike, images_dir: str | os.PathLike,
