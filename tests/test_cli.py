@@ -32,6 +32,20 @@ def test_check_error_is_one_line_naming_the_file(tmp_path, make_tiny_survey):
     assert "Traceback" not in result.output
 
 
+def test_a_refusal_without_quiet_is_one_line_and_no_empty_progress_bar(tmp_path,
+                                                                         make_tiny_survey):
+    root = make_tiny_survey(tmp_path)
+    model = tmp_path / "m.npz"
+    assert runner.invoke(app, ["-q", "fit", str(root), "--mode", "greyworld", "--out",
+                               str(model)]).exit_code == 0
+    # the progress bars are on (no -q); correct refuses before any work
+    result = runner.invoke(app, ["correct", str(root), "--model", str(model), "--out",
+                                 str(root / "images")])
+    assert result.exit_code == 1
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and "into an input folder" in lines[0], result.output
+
+
 def test_check_mixed_sizes(tmp_path, make_tiny_survey):
     result = runner.invoke(app, ["-q", "check", str(make_tiny_survey(tmp_path, ((8, 6), (6, 8))))])
     assert result.exit_code == 1 and "images differ in size" in result.output

@@ -203,15 +203,24 @@ def progress_bar(description: str) -> Iterator[Callable[[int, int], None]]:
         TimeRemainingColumn,
     )
 
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn(), TimeRemainingColumn(), console=_console(),
-                  transient=False) as bar:
-        task = bar.add_task(description, total=None)
+    # Shown from the first update on: a stage that refuses its input before any work prints
+    # its one error line and no empty bar.
+    state: dict = {}
 
-        def update(done: int, total: int) -> None:
-            bar.update(task, completed=done, total=total)
+    def update(done: int, total: int) -> None:
+        if "bar" not in state:
+            bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                           TimeElapsedColumn(), TimeRemainingColumn(), console=_console(),
+                           transient=False)
+            bar.start()
+            state["bar"], state["task"] = bar, bar.add_task(description, total=None)
+        state["bar"].update(state["task"], completed=done, total=total)
 
+    try:
         yield update
+    finally:
+        if "bar" in state:
+            state["bar"].stop()
 
 
 @contextmanager
