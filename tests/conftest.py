@@ -36,8 +36,9 @@ def sim_survey_eq7(tmp_path_factory) -> SimulationResult:
 def make_tiny_survey():
     """Factory for a flat grey survey without SfM: ``make_tiny_survey(root, sizes, ranges)``.
 
-    Writes ``images/s<k>.png`` (value 0.25) of the given ``(width, height)`` sizes and, with
-    ``ranges``, ``ranges/s<k>.tif`` (2.0 m everywhere); returns ``root``.
+    Writes ``images/s<k>.png`` (0.25, with a faint left-right gradient) of the given
+    ``(width, height)`` sizes and, with ``ranges``, ``ranges/s<k>.tif`` (2.0 m everywhere);
+    returns ``root``.
     """
     import numpy as np
 
@@ -45,7 +46,9 @@ def make_tiny_survey():
 
     def make(root, sizes=((8, 6), (8, 6)), ranges=True):
         for k, (w, h) in enumerate(sizes):
-            write_image(root / "images" / f"s{k}.png", np.full((h, w, 3), 0.25))
+            # grey with a faint gradient: a survey of constant images is refused by fit
+            shade = 0.25 + 0.01 * np.linspace(-1, 1, w)[None, :, None]
+            write_image(root / "images" / f"s{k}.png", np.broadcast_to(shade, (h, w, 3)))
             if ranges:
                 write_range(root / "ranges" / f"s{k}.tif", np.full((h, w), 2.0))
         return root

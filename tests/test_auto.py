@@ -20,6 +20,7 @@ def _copy(survey, dest):
     return dest
 
 
+@pytest.mark.slow
 def test_auto_keeps_the_best_held_out_mode_and_records_every_score(sim_survey, tmp_path):
     path = fit_survey(sim_survey.survey, mode="auto", out=tmp_path / "m.npz")
     params = load_model(path)
@@ -36,6 +37,7 @@ def test_auto_keeps_the_best_held_out_mode_and_records_every_score(sim_survey, t
     assert sel["beats_raw"]
 
 
+@pytest.mark.slow
 def test_a_survey_no_mode_can_improve_gets_exposure_only_and_a_warning(
         sim_survey, tmp_path, caplog):
     """Raw images already consistent (the true albedo) and scrambled range maps."""
@@ -174,6 +176,7 @@ def test_natural_target_keeps_the_level_and_clips_almost_nothing(sim_survey, tmp
     assert np.mean(means) == pytest.approx(level, rel=0.15)
 
 
+@pytest.mark.slow
 def test_an_unrecorded_auto_exposure_that_hides_the_altitude_is_said(sim_survey, tmp_path):
     """Each frame scaled to one mean level, as a camera's auto-exposure does: the frames'
     brightness no longer falls with their range while the tracks' still does, and the fit
@@ -196,6 +199,7 @@ def test_an_unrecorded_auto_exposure_that_hides_the_altitude_is_said(sim_survey,
     assert "unrecorded auto-exposure?" in notes["auto"]
 
 
+@pytest.mark.slow
 def test_multiview_fits_sunlight_only_where_brightness_does_not_fall_as_strobes_give(
         sim_survey_eq7, tmp_path):
     """Eq. 7 has no strobes: the exposure fit's fall-off is shallower than d^-1.75, so

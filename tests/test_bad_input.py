@@ -669,7 +669,11 @@ def check_values(root, model):
             usage(["check", root, "--bayer", "RGGX"], "--bayer")]
 
 
-CASES = [pytest.param(func, id=func.__name__) for func in (
+# These fit in auto mode or run several commands, seconds each: in the slow tier.
+SLOW_CASES = {"range_unknown_everywhere", "fit_values"}
+CASES = [pytest.param(func, id=func.__name__,
+                      marks=[pytest.mark.slow] if func.__name__ in SLOW_CASES else [])
+         for func in (
     image_1bit_grey_png, image_grey_png_in_rgb_survey, image_uint32_tiff, image_int32_tiff,
     image_int16_tiff, image_bool_rgb_tiff, image_float64_above_one, image_float32_nan,
     image_two_channels,

@@ -38,7 +38,7 @@ def test_a_refusal_without_quiet_is_one_line_and_no_empty_progress_bar(tmp_path,
     model = tmp_path / "m.npz"
     assert runner.invoke(app, ["-q", "fit", str(root), "--mode", "greyworld", "--out",
                                str(model)]).exit_code == 0
-    # the progress bars are on (no -q); correct refuses before any work
+    # no -q (bars only on a terminal); correct refuses before any work
     result = runner.invoke(app, ["correct", str(root), "--model", str(model), "--out",
                                  str(root / "images")])
     assert result.exit_code == 1
@@ -195,6 +195,7 @@ def test_an_unreadable_image_is_skipped_with_a_warning_unless_strict(tmp_path, m
     assert sorted(p.name for p in out.glob("*.png")) == ["s0.png", "s1.png"]
 
 
+@pytest.mark.slow
 def test_ranges_from_the_simulated_model_and_mesh(sim_survey, tmp_path):
     import shutil
 
@@ -222,6 +223,7 @@ def test_sfm_refuses_a_bad_scale_source(sim_survey):
     assert len(result.output.strip().splitlines()) == 1 and "scale" in result.output
 
 
+@pytest.mark.slow
 def test_texture_and_consistency_commands(sim_survey, tmp_path):
     survey = str(sim_survey.survey)
     out = tmp_path / "raw.ply"
@@ -241,6 +243,7 @@ def test_texture_and_consistency_commands(sim_survey, tmp_path):
     assert len(list(maps.glob("*.png"))) >= 1 and len(list(maps.glob("*.ply"))) == 2
 
 
+@pytest.mark.slow
 def test_run_writes_the_report(sim_survey, tmp_path):
     out = tmp_path / "run"
     result = runner.invoke(app, ["-q", "run", str(sim_survey.survey), "--out", str(out),

@@ -234,6 +234,7 @@ def test_outputs_read_back(sim_consistency, sim_survey):
         assert image is not None and image.shape[0] > 200 and image.std() > 10
 
 
+@pytest.mark.slow
 def test_refuses_to_overwrite_and_names_bad_inputs(sim_survey, tmp_path):
     survey = sim_survey.survey
     sets = {"raw": survey / "images"}
@@ -279,6 +280,7 @@ def corrected_run(tmp_path_factory):
                               map_cells=32)
 
 
+@pytest.mark.slow
 def test_attenuation_correction_lowers_the_variance_across_the_map(corrected_run):
     pixel = corrected_run.sets["pixel"].summary
     attenuation = corrected_run.sets["attenuation"].summary

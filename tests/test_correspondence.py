@@ -88,6 +88,7 @@ def test_structure_kept_sees_haze_blur_speckle_and_flattening():
     assert structure_kept(base, np.full_like(base, 0.3)) == 0.0
 
 
+@pytest.mark.slow
 def test_exposure_from_a_chain_of_overlapping_frames_with_outliers():
     """A long sequence where each frame overlaps only its neighbours, 5% glints."""
     rng = np.random.default_rng(2)

@@ -406,6 +406,7 @@ def simulated(request, tmp_path_factory):
     return survey, Path(result.truth)
 
 
+@pytest.mark.slow
 def test_true_albedo_is_consistent_and_raw_images_are_not(simulated):
     survey, truth = simulated
     albedo = evaluate_survey(survey, truth / "albedo", truth, n_points=5000)
@@ -416,6 +417,7 @@ def test_true_albedo_is_consistent_and_raw_images_are_not(simulated):
     assert raw["inconsistency_index"]["mean"] > 5 * albedo["inconsistency_index"]["mean"]
 
 
+@pytest.mark.slow
 def test_with_the_true_geometry_in_the_truth_folder_the_mesh_index_ignores_sfm_errors(
         sim_survey, tmp_path):
     """A survey whose own poses are off (3 cm per image) scores worse on its own geometry;

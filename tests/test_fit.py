@@ -255,6 +255,7 @@ def degenerate_surveys(draw):
     return stats, b_hi, min_count, min_bins
 
 
+@pytest.mark.slow
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(degenerate_surveys())
 def test_fit_is_finite_and_within_bounds_for_any_input(case):
@@ -530,6 +531,7 @@ def _contrast_by_range(sim, stats, fit) -> np.ndarray:
     return out
 
 
+@pytest.mark.slow
 def test_non_negative_offset_keeps_corrected_contrast_from_drifting_with_range(sim_survey):
     # On the physical simulator the strobes' inverse-square fall-off is not an exponential;
     # with c free, the fit bends the curve with a negative c, and Eq. 22's sigma_x(d) =
@@ -660,6 +662,7 @@ def test_shared_fit_flat_data_falls_back():
     assert_array_equal(fit.b, 0)
 
 
+@pytest.mark.slow
 def test_shared_fit_on_a_fine_grid_searches_blocks_of_cells(monkeypatch):
     import seacolour.fit as fit_module
 

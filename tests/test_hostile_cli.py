@@ -96,7 +96,8 @@ def _write_ascii_ply(path: Path, vertices, faces) -> None:
 def _mesh_commands(root: Path) -> list[list]:
     """Every command that loads the survey's mesh; outputs beside the survey."""
     tmp = root.parent
-    return [["ranges", root, "--overwrite"],
+    return [["check", root],
+            ["ranges", root, "--overwrite"],
             ["texture", root, "--images", root / "images", "--out", tmp / "t.ply"],
             ["evaluate", root, "--images", root / "images", "--json", tmp / "m.json"],
             ["consistency", root, "--images", root / "images", "--out", tmp / "maps"],
@@ -201,10 +202,15 @@ def test_constant_images_refused_by_run(survey):
     assert result.exit_code == 1, result.output
     error = [line for line in result.output.splitlines() if line.startswith("error:")]
     assert len(error) == 1, result.output
-    assert "images: all 6 images are constant (no spatial variance)" in error[0]
-    assert snapshot(survey) == before
+    # refused by the fit, before any model or image is written
+    assert "images: every image is one constant value (mean R/G/B 0 / 0 / 0" in error[0]
+    assert snapshot(survey) == before and not (survey.parent / "run").exists()
+    result = invoke(["fit", survey, "--out", survey.parent / "m.npz"])
+    assert result.exit_code == 1 and "every image is one constant value" in result.output
+    assert not (survey.parent / "m.npz").exists()
 
 
+@pytest.mark.slow
 def test_plots_draw_empty_and_constant_data():
     import matplotlib
 
@@ -369,6 +375,7 @@ def _check_in_subprocess(survey: Path) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow
 def test_no_native_or_library_lines_on_stderr(survey):
     """libpng's warnings (fd 2, from C) and tifffile's log lines never reach stderr."""
     _png_with_short_iccp(survey / "images" / "img_0002.png")
@@ -558,3 +565,60 @@ def test_multiview_camera_size_mismatch_names_the_image(survey):
                 f"{survey / 'sfm'} is 32x24")
     for mode in ("multiview", "auto"):
         refused(["fit", survey, "--mode", mode, "--out", survey.parent / "m.npz"], expected)
+
+
+# --------------------------------------------------------------------------------------------
+# Found by an adversarial pass over the issue's cases
+# --------------------------------------------------------------------------------------------
+
+def test_an_image_entry_that_is_no_regular_file_is_named(survey):
+    import os
+
+    target = survey / "images" / "img_0003.png"
+    target.unlink()
+    os.mkfifo(target)  # read, it would block; listed, it was dropped silently
+    line = one_line(invoke(["check", survey]))  # (a snapshot would block on the FIFO)
+    assert f"{target}: not a regular file" in line
+    assert target.is_fifo() and not (survey / "seacolour").exists()
+    target.unlink()
+    target.symlink_to(survey / "images" / "missing.png")  # a broken link
+    line = one_line(invoke(["fit", survey, "--mode", "pixel", "--out", survey.parent / "m.npz"]))
+    assert f"{target}: not a regular file" in line and not (survey.parent / "m.npz").exists()
+
+
+def test_a_negative_camera_width_names_the_line(survey):
+    from seacolour.sfm import read_model
+
+    text = survey.parent / "text"
+    text.mkdir()
+    read_model(survey / "sfm")  # binary or text: rewrite it as text with one bad camera
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(survey / "sfm"))
+    rec.write_text(str(text))
+    lines = (text / "cameras.txt").read_text().splitlines()
+    k = next(i for i, line in enumerate(lines) if line and not line.startswith("#"))
+    parts = lines[k].split()
+    parts[2] = f"-{parts[2]}"
+    lines[k] = " ".join(parts)
+    (text / "cameras.txt").write_text("\n".join(lines) + "\n")
+    shutil.rmtree(survey / "sfm")
+    shutil.copytree(text, survey / "sfm")
+    refused(["ranges", survey, "--overwrite"], f"{survey / 'sfm' / 'cameras.txt'}: line {k + 1}",
+            "WIDTH and HEIGHT must be positive integers")
+
+
+def test_an_output_that_is_no_regular_file_is_not_replaced(survey, tmp_path):
+    import os
+
+    fifo = tmp_path / "metrics.json"
+    os.mkfifo(fifo)
+    line = one_line(invoke(["evaluate", survey, "--images", survey / "images", "--json", fifo,
+                            "--overwrite"]))
+    assert f"{fifo}: exists and is not a regular file" in line
+    assert fifo.is_fifo()
+
+
+def test_an_image_set_needs_a_name_before_the_equals_sign(survey):
+    refused(["consistency", survey, "--images", f"={survey / 'images'}", "--out",
+             survey.parent / "maps"], "no set name before '='")

@@ -225,6 +225,7 @@ def test_a_locked_folder_refuses_consistency_and_texture(work):
     assert (models / "m.ply").is_file() and not (models / LOCK_NAME).exists()
 
 
+@pytest.mark.slow
 def test_a_killed_holder_leaves_no_lock(work):
     out = work / "out"
     holder = _hold(out, "correct")
@@ -257,6 +258,7 @@ GATED = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_two_corrects_on_one_folder_one_fails_the_other_is_intact(work):
     s, out = work / "survey", work / "out"
     assert cli("correct", s, "--model", work / "pixel.npz", "--out", work / "solo",
@@ -354,6 +356,14 @@ def test_simulate_overwrite_refuses_a_real_survey(work):
     (work / "fresh-truth" / "albedo" / "a.tif").write_bytes(b"field data")
     refused(work, ["simulate", work / "fresh", "--overwrite", *tiny],
             "fresh-truth: not a simulated survey", "albedo")
+    # not while a job holds a folder of it (fit holds SURVEY/seacolour)
+    holder = _hold(work / "survey" / "seacolour", "fit")
+    try:
+        refused(work, ["simulate", work / "survey", "--overwrite", *tiny],
+                f"{work / 'survey' / 'seacolour'}: in use by another seacolour job "
+                f"(pid {holder.pid}, fit")
+    finally:
+        _release(holder)
     # a simulated survey is still replaced
     assert cli("simulate", work / "survey", "--overwrite", *tiny).exit_code == 0
     assert len(list((work / "survey" / "images").glob("*.png"))) == 2

@@ -70,6 +70,7 @@ def _files(folder, pattern):
     return {p.name: p.read_bytes() for p in sorted(folder.glob(pattern))}
 
 
+@pytest.mark.slow
 def test_killed_correct_resumes_to_the_uninterrupted_result(big_survey, tmp_path):
     model = fit_survey(big_survey, out=tmp_path / "m.npz", grid=8)
     args = ["correct", str(big_survey), "--model", str(model), "--scheduler", "synchronous"]
@@ -82,6 +83,7 @@ def test_killed_correct_resumes_to_the_uninterrupted_result(big_survey, tmp_path
     assert not list((tmp_path / "resumed").glob(".seacolour-tmp-*"))
 
 
+@pytest.mark.slow
 def test_killed_ranges_resume_to_the_uninterrupted_result(big_survey, tmp_path):
     copies = {}
     for name in ("whole", "resumed"):

@@ -82,6 +82,7 @@ def true_rig():
     return Rig.symmetric(0.4, 8.0, 2.0)
 
 
+@pytest.mark.slow
 def test_water_backscatter_and_lighting_are_recovered_with_a_known_rig(true_rig):
     obs, _ = synthetic_observations(true_rig)
     # the model the data follow: cos^p beams of equal power, fixed exposure, no ambient light
@@ -92,6 +93,7 @@ def test_water_backscatter_and_lighting_are_recovered_with_a_known_rig(true_rig)
     assert not fit.rig_fitted and (fit.residual < 0.03).all()
 
 
+@pytest.mark.slow
 def test_the_strobe_offset_is_fitted_within_5_cm(true_rig):
     obs, _ = synthetic_observations(true_rig, seed=1)
     fit = fit_multiview(obs, H, W, grid=(8, 6))
@@ -101,6 +103,7 @@ def test_the_strobe_offset_is_fitted_within_5_cm(true_rig):
     np.testing.assert_allclose(fit.attenuation, TRUE_B, rtol=0.10)
 
 
+@pytest.mark.slow
 def test_corrected_reflectance_agrees_across_views_whatever_the_colour(true_rig):
     obs, refl = synthetic_observations(true_rig, seed=2)
     # the cos^p model, which the inversion below writes out by hand
@@ -148,6 +151,7 @@ def test_rig_files(tmp_path, true_rig):
         Rig.symmetric(0.3, 0.0, -1.0)
 
 
+@pytest.mark.slow
 def test_multiview_mode_end_to_end(sim_survey, tmp_path):
     from seacolour.evaluate import evaluate_survey
     from seacolour.pipeline import correct_survey, fit_survey
@@ -189,6 +193,7 @@ def test_multiview_mode_end_to_end(sim_survey, tmp_path):
     assert index["multiview"] < 0.75 * index["attenuation"], index
 
 
+@pytest.mark.slow
 def test_a_given_rig_through_the_cli_and_what_inspect_and_plots_show(sim_survey, tmp_path,
                                                                     true_rig):
     from typer.testing import CliRunner

@@ -108,6 +108,7 @@ def rig():
     return Rig.symmetric(0.4, 8.0, 2.0)
 
 
+@pytest.mark.slow
 def test_unequal_strobes_and_a_ring_beam_are_recovered(rig):
     obs, _, _, _ = field_observations(rig, ambient=np.zeros(3), gains=False, n_points=1500)
     # Fixed exposure here, and not fitted: with per-view gains fitted too the ratio comes out
@@ -127,6 +128,7 @@ def test_unequal_strobes_and_a_ring_beam_are_recovered(rig):
     assert (fit.residual < 0.02).all()  # the noise is 1%: the model explains the light
 
 
+@pytest.mark.slow
 def test_per_view_exposure_gains_are_recovered(rig):
     obs, _, gains, _ = field_observations(rig, ambient=np.zeros(3), n_points=1500, seed=3,
                                           **COS2)
@@ -142,6 +144,7 @@ def test_per_view_exposure_gains_are_recovered(rig):
     assert fit.view_terms("unknown")[0] == 1.0
 
 
+@pytest.mark.slow
 def test_ambient_light_is_kept_where_it_explains_the_images(rig):
     obs, _, _, strength = field_observations(rig, gains=False, n_points=1500, seed=4, **COS2)
     fit = fit_multiview(obs, H, W, rig=rig, grid=(8, 6), lighting="auto")
@@ -155,6 +158,7 @@ def test_ambient_light_is_kept_where_it_explains_the_images(rig):
     assert (fit.residual < 0.035).all()
 
 
+@pytest.mark.slow
 def test_auto_drops_ambient_light_that_is_not_there(rig):
     obs, _, _, _ = field_observations(rig, ambient=np.zeros(3), gains=False, n_points=1500,
                                       seed=1, **COS2)
@@ -163,6 +167,7 @@ def test_auto_drops_ambient_light_that_is_not_there(rig):
     assert "strobes only" in fit.notes["lighting"]
 
 
+@pytest.mark.slow
 def test_a_sunlit_survey_without_strobes(rig):
     obs, _, _, strength = field_observations(rig, ambient=np.array([0.02, 0.3, 0.4]),
                                              strobes=False, gains=False, n_points=1500,

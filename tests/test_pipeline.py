@@ -36,6 +36,7 @@ def test_fit_then_correct_greyworld_hits_the_target(survey, tmp_path):
     np.testing.assert_allclose(pixels.std(0), 0.16, atol=0.01)
 
 
+@pytest.mark.slow
 def test_inputs_untouched_and_outputs_refused_without_overwrite(survey, tmp_path):
     before = _digest(survey)
     model = fit_survey(survey, mode="pixel", out=tmp_path / "m.npz", grid=8)
@@ -60,6 +61,7 @@ def test_inputs_untouched_and_outputs_refused_without_overwrite(survey, tmp_path
     assert [Path(n).suffix for n in names[1:]] == [".jpg"] * 24
 
 
+@pytest.mark.slow
 def test_unreadable_images_are_skipped_counted_and_strict_refuses(survey, tmp_path):
     import shutil
 
@@ -82,6 +84,7 @@ def test_unreadable_images_are_skipped_counted_and_strict_refuses(survey, tmp_pa
     assert result.skipped == read_skipped(tmp_path / "out" / JOURNAL) == params.survey["skipped"]
 
 
+@pytest.mark.slow
 def test_default_model_location_and_survey_description(survey, tmp_path):
     import shutil
 
@@ -96,6 +99,7 @@ def test_default_model_location_and_survey_description(survey, tmp_path):
     assert params.selection
 
 
+@pytest.mark.slow
 def test_statistics_do_not_depend_on_the_number_of_threads(survey, tmp_path):
     one = load_model(fit_survey(survey, out=tmp_path / "1.npz", grid=8, workers=1))
     two = load_model(fit_survey(survey, out=tmp_path / "2.npz", grid=8, workers=2))
@@ -143,6 +147,7 @@ def acceptance_run(tmp_path_factory):
                       target_std=0.16, exposure="off")
 
 
+@pytest.mark.slow
 def test_paper_ordering_of_the_corrections(acceptance_run):
     index = {name: m["inconsistency_index"]["mean"]
              for name, m in acceptance_run.metrics.items()}
@@ -153,6 +158,7 @@ def test_paper_ordering_of_the_corrections(acceptance_run):
         assert r2["attenuation"][channel] > r2["pixel"][channel]
 
 
+@pytest.mark.slow
 def test_run_writes_images_model_and_metrics(acceptance_run):
     import json
 

@@ -59,6 +59,7 @@ def _no_temporaries(folder):
     assert not [p.name for p in folder.iterdir() if p.name.startswith(".")]
 
 
+@pytest.mark.slow
 def test_make_plots_writes_all_and_refuses_to_overwrite(sim_survey, run, image_sets,
                                                         tmp_path):
     result, _ = run
@@ -145,6 +146,7 @@ def test_sample_pixels_without_a_range_map(sim_survey, tmp_path):
     assert_array_equal(samples.intensity[1, 0], read_image(items[1].image)[4, 3])
 
 
+@pytest.mark.slow
 def test_sample_pixels_stops_at_a_bad_image(sim_survey, run, tmp_path):
     survey = tmp_path / "small"
     (survey / "images").mkdir(parents=True)
@@ -163,6 +165,7 @@ def test_sample_pixels_stops_at_a_bad_image(sim_survey, run, tmp_path):
     assert not (tmp_path / "p.png").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("pixels, match", [
     ([(W, 0)], r"pixels\[0\] = \(160, 0\) is outside the 160x120 image"),
     ([(5, 5), (0, H)], r"pixels\[1\] = \(0, 120\) is outside"),
@@ -199,6 +202,7 @@ def _pixel_with(model, fitted):
     return int(u), int(v), int(ch)
 
 
+@pytest.mark.slow
 def test_fit_curves_follow_the_model(run):
     model = _with_fallback(run[1])
     lo, hi = model.edges[0], model.edges[-1]
@@ -224,6 +228,7 @@ def test_fit_curves_follow_the_model(run):
     assert mu1.shape == sigma1.shape == (3,)
 
 
+@pytest.mark.slow
 def test_fit_curves_of_models_without_a_fit(run):
     _, model = run
     pixel = dataclasses.replace(model, mode="pixel", fit=None)
@@ -240,6 +245,7 @@ def test_fit_curves_of_models_without_a_fit(run):
         fit_curves(model, 0, -1, [2.0])
 
 
+@pytest.mark.slow
 def test_the_curves_drawn_are_the_models(sim_survey, run):
     model = _with_fallback(run[1])
     fitted = _pixel_with(model, fitted=True)
@@ -271,6 +277,7 @@ def test_the_curves_drawn_are_the_models(sim_survey, run):
         assert_allclose(offsets[:, 1], samples.intensity[known, row, ch])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["pixel", "greyworld"])
 def test_parameter_maps_without_a_fit(run, tmp_path, mode):
     _, model = run
@@ -283,6 +290,7 @@ def test_parameter_maps_without_a_fit(run, tmp_path, mode):
     assert len(fig.axes) == 6 + 2  # mean and std per channel, two colour bars
 
 
+@pytest.mark.slow
 def test_parameter_maps_name_the_fallback_reasons(run):
     _, model = run
     fig = plots._figure(8, 12)
@@ -298,6 +306,7 @@ def test_parameter_maps_name_the_fallback_reasons(run):
             "samples"} <= labels
 
 
+@pytest.mark.slow
 def test_before_after_and_histogram_arguments(image_sets, tmp_path):
     with pytest.raises(ValueError, match=r"image_sets\['raw'\]: no image 'nope'"):
         plot_before_after(image_sets, ["img_0000", "nope"], tmp_path / "b.png")
@@ -314,6 +323,7 @@ def test_before_after_and_histogram_arguments(image_sets, tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_raw_display_factor(image_sets):
     raw = [read_image(image_sets["raw"] / f"img_000{k}.png") for k in (0, 5)]
     top = np.percentile(np.concatenate([im.ravel() for im in raw]), 99.5)

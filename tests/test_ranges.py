@@ -220,6 +220,7 @@ def _errors_away_from_edges(written, truth_dir):
     return np.concatenate(errors), float(np.mean(coverage))
 
 
+@pytest.mark.slow
 def test_mesh_ranges_match_the_truth(survey, sim_survey):
     calls = []
     result = compute_ranges(survey, progress=lambda d, t: calls.append((d, t)))
@@ -243,6 +244,7 @@ def test_point_ranges_match_the_truth_where_supported(survey, sim_survey):
     assert coverage > 0.6
 
 
+@pytest.mark.slow
 def test_threads_and_engines_give_the_same_ranges(survey, tmp_path):
     one = compute_ranges(survey, workers=1)
     assert one.engine == "raster" and one.fallbacks == 0
@@ -255,6 +257,7 @@ def test_threads_and_engines_give_the_same_ranges(survey, tmp_path):
         np.testing.assert_allclose(read_range(path), a, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_existing_range_maps_are_not_overwritten(survey):
     (survey / "ranges").mkdir()
     write_range(survey / "ranges" / "img_0003.npy", np.ones((120, 160), np.float32))
@@ -278,6 +281,7 @@ def test_scale_makes_ranges_metric_and_scales_them(survey, sim_survey):
         compute_ranges(survey, scale=-1, overwrite=True)
 
 
+@pytest.mark.slow
 def test_sfm_metadata_declares_metric_units(survey):
     (survey / "sfm" / "seacolour.json").unlink()  # a model nothing scaled: model units
     result = compute_ranges(survey)

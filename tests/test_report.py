@@ -119,6 +119,7 @@ def _grid_mesh(n: int, colours: bool) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
 # --------------------------------------------------------------------------- the page
 
+@pytest.mark.slow
 def test_page_references_only_local_files_that_exist(report):
     out = report.parent
     assert report == out / "index.html" and out == report.parents[0]
@@ -140,6 +141,7 @@ def test_page_references_only_local_files_that_exist(report):
         assert "fetch(" not in text and "XMLHttpRequest" not in text
 
 
+@pytest.mark.slow
 def test_page_shows_plots_examples_and_notes_missing_stages(report, run):
     text = report.read_text()
     page = _parse(report)
@@ -158,6 +160,7 @@ def test_page_shows_plots_examples_and_notes_missing_stages(report, run):
     assert "The survey&#x27;s mesh" in text
 
 
+@pytest.mark.slow
 def test_metrics_values_appear_and_the_best_is_highlighted(report, run):
     text = report.read_text()
     metrics = json.loads((run / "metrics.json").read_text())
@@ -174,6 +177,7 @@ def test_metrics_values_appear_and_the_best_is_highlighted(report, run):
     assert 'class="best"' in rows["attenuation"].split("<td")[5]
 
 
+@pytest.mark.slow
 def test_fit_diagnostics_and_provenance(report, run):
     from seacolour.model import load_model, model_summary
 
@@ -189,6 +193,7 @@ def test_fit_diagnostics_and_provenance(report, run):
     assert f"{lo:.3f} / {median:.3f} / {hi:.3f}" in text
 
 
+@pytest.mark.slow
 def test_unreadable_images_skipped_by_fit_and_correct_are_listed(report, run, tmp_path):
     from seacolour.journal import Journal
     from seacolour.model import load_model, save_model
@@ -206,6 +211,7 @@ def test_unreadable_images_skipped_by_fit_and_correct_are_listed(report, run, tm
     assert "<b>correct</b>: images/img_0009.png: file is empty" in text
 
 
+@pytest.mark.slow
 def test_refuses_to_overwrite_and_replaces_with_overwrite(run, tmp_path):
     out = tmp_path / "rep"
     index = write_report(run, out, command="first")
@@ -218,6 +224,7 @@ def test_refuses_to_overwrite_and_replaces_with_overwrite(run, tmp_path):
     assert oct(index.stat().st_mode & 0o777) == "0o644"
 
 
+@pytest.mark.slow
 def test_errors_name_the_file_and_write_nothing(run, tmp_path):
     with pytest.raises(ValueError, match="nowhere: run folder does not exist"):
         write_report(tmp_path / "nowhere")
@@ -241,6 +248,7 @@ def test_errors_name_the_file_and_write_nothing(run, tmp_path):
     assert not (empty / "report").exists() and not (tmp_path / "rep").exists()
 
 
+@pytest.mark.slow
 def test_missing_or_broken_images_become_notes_not_broken_images(run, tmp_path):
     from matplotlib.figure import Figure
 
@@ -268,6 +276,7 @@ def test_missing_or_broken_images_become_notes_not_broken_images(run, tmp_path):
     assert _mesh_data(index.parent)["triangleCount"] > 0
 
 
+@pytest.mark.slow
 def test_a_survey_that_moved_is_a_note(run, tmp_path):
     from seacolour.model import load_model, save_model
 
@@ -282,6 +291,7 @@ def test_a_survey_that_moved_is_a_note(run, tmp_path):
     assert "assets/mesh.js" not in text and _parse(index).imgs == []
 
 
+@pytest.mark.slow
 def test_textured_model_is_preferred_and_decimated(run, tmp_path):
     light = _light_run(run, tmp_path / "run")
     vertices, faces, rgb = _grid_mesh(130, colours=True)
@@ -302,6 +312,7 @@ def test_textured_model_is_preferred_and_decimated(run, tmp_path):
     assert "decimated from 33,282 by vertex clustering" in text
 
 
+@pytest.mark.slow
 def test_mesh_without_colours_is_coloured_by_height(run, tmp_path):
     light = _light_run(run, tmp_path / "run")
     vertices, faces, _ = _grid_mesh(20, colours=False)
@@ -347,6 +358,7 @@ def _non_background(png: bytes) -> tuple[float, float]:
     return float((diff > 12).mean()), float(fg.std()) if len(fg) else 0.0
 
 
+@pytest.mark.slow
 def test_report_in_a_real_browser(report):
     pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
     executable = _chromium()
@@ -420,6 +432,7 @@ def test_report_in_a_real_browser(report):
             browser.close()
 
 
+@pytest.mark.slow
 def test_region_comparison_becomes_a_table(run, tmp_path):
     light = _light_run(run, tmp_path / "run")
     maps = light / "consistency"

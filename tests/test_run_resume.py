@@ -193,6 +193,7 @@ def _run(survey: Path, out: Path, *extra: str):
     return runner.invoke(app, ["-q", "run", str(survey), "--out", str(out), *FAST, *extra])
 
 
+@pytest.mark.slow
 def test_other_arguments_refused_naming_what_differs(survey, tmp_path):
     out = tmp_path / "run"
     assert _run(survey, out).exit_code == 0

@@ -41,7 +41,9 @@ def _concat(a, b):  # associative, not commutative: any reordering shows
     return a + b
 
 
-@pytest.mark.parametrize("spec", SCHEDULERS)
+# A process pool's start-up is most of this test's time: that one is in the slow tier.
+@pytest.mark.parametrize("spec", [pytest.param(s, marks=pytest.mark.slow) if s == "processes"
+                                  else s for s in SCHEDULERS])
 def test_map_and_reduce_keep_job_order(spec):
     scheduler = Scheduler.of(spec, 2)
     jobs = list(range(11))
@@ -132,6 +134,7 @@ def _bytes(folder, pattern):
     return {p.name: p.read_bytes() for p in sorted(folder.glob(pattern))}
 
 
+@pytest.mark.slow
 def test_cluster_results_equal_the_serial_path_bit_for_bit(sim_survey, tmp_path, cluster):
     address, _ = cluster
     survey = sim_survey.survey
@@ -155,6 +158,7 @@ def test_cluster_results_equal_the_serial_path_bit_for_bit(sim_survey, tmp_path,
     assert colours[0] == colours[1]
 
 
+@pytest.mark.slow
 def test_cluster_range_maps_equal_the_serial_ones(sim_survey, tmp_path, cluster):
     import shutil
 
@@ -175,6 +179,7 @@ def _kill_one_worker(client):
     os.kill(next(iter(pids.values())), signal.SIGKILL)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stage", ["fit", "correct"])
 def test_a_worker_killed_mid_run_changes_nothing(sim_survey, tmp_path, cluster, stage):
     address, client = cluster

@@ -329,6 +329,7 @@ def _files(root: Path) -> dict[str, bytes]:
             if p.is_file()}
 
 
+@pytest.mark.slow
 def test_reproducible_by_seed(tmp_path):
     first = simulate_survey(tmp_path / "a", seed=3, **TINY)
     again = simulate_survey(tmp_path / "b", seed=3, **TINY)

@@ -124,6 +124,7 @@ def test_auto_exposure_scales_each_frame_to_the_target():
     np.testing.assert_allclose(gains * meters, 0.18, rtol=1e-4)  # ... against brightness
 
 
+@pytest.mark.slow
 def test_exposure_json_holds_the_gains_the_images_show(field, tmp_path):
     fixed = simulate_survey(tmp_path / "fixed", preset=replace(field.params,
                                                                auto_exposure_target=0.0),

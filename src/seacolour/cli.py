@@ -28,6 +28,7 @@ from typing import Annotated, Any, Literal, TypeVar
 import typer
 
 from seacolour import __version__
+from seacolour.errors import SeacolourError
 from seacolour.multiview import LIGHTINGS
 
 log = logging.getLogger("seacolour")
@@ -190,8 +191,12 @@ _TERMINAL: list[bool | None] = [None]  # None: let rich tell
 
 @contextmanager
 def progress_bar(description: str) -> Iterator[Callable[[int, int], None]]:
-    """A rich progress bar on stderr, as a ``progress(done, total)`` callback."""
-    if _STATE["quiet"]:
+    """A rich progress bar on stderr, as a ``progress(done, total)`` callback.
+
+    None with ``-q``, or where stderr is no terminal (a log file, a pipe, a batch job): there
+    a bar is one frozen line among the messages, and the one-line error contract counts it.
+    """
+    if _STATE["quiet"] or not _console().is_terminal:
         yield lambda done, total: None
         return
     from rich.progress import (
@@ -282,8 +287,8 @@ def _parse_size(text: str) -> tuple[int, int]:
     try:
         width, height = (int(part) for part in text.lower().split("x"))
     except ValueError:
-        raise ValueError(f"--size must look like WIDTHxHEIGHT (e.g. 340x256), got {text!r}"
-                         ) from None
+        raise SeacolourError(f"--size must look like WIDTHxHEIGHT (e.g. 340x256), got {text!r}"
+                             ) from None
     return width, height
 
 
@@ -427,12 +432,16 @@ def check(
     srgb: Srgb = None,
     max_pixels: MaxPixels = None,
 ) -> None:
-    """Validate a survey folder against the contract, reading every image and range map."""
+    """Validate a survey folder against the contract, reading every image and range map
+    and the mesh."""
     from seacolour.progress import track
+    from seacolour.sfm.mesh import read_mesh
     from seacolour.survey import discover_survey, load_item
 
     found = discover_survey(survey)
     options = image_options(bit_depth, bayer, srgb, max_pixels)
+    if found.mesh is not None:
+        read_mesh(found.mesh)  # validated as every stage that uses it does
     for path in found.ignored:
         log.warning("%s: not a supported image format; ignored", path)
     for path in found.orphan_ranges:
@@ -513,15 +522,15 @@ def ranges(
         from seacolour.sfm.meshing import model_geometry
 
         if metashape is not None:
-            raise ValueError("--build-mesh auto needs a COLMAP model with points, not "
-                             "--metashape")
+            raise SeacolourError("--build-mesh auto needs a COLMAP model with points, not "
+                                 "--metashape")
         geometry = model_geometry(sfm if sfm is not None else survey / "sfm")
         log.info("%s", geometry.message)
         build_mesh = "heightfield" if geometry.method == "heightfield" else None
         if build_mesh is None:
             if method == "mesh":
-                raise ValueError(f"--build-mesh auto chose no mesh ({geometry.message}); "
-                                 "drop --method mesh or pass --build-mesh heightfield")
+                raise SeacolourError(f"--build-mesh auto chose no mesh ({geometry.message}); "
+                                     "drop --method mesh or pass --build-mesh heightfield")
             method = "points"
     if build_mesh is not None:
         from seacolour.sfm.meshing import build_mesh as mesh_points
@@ -589,8 +598,8 @@ def sfm_command(
         try:
             known = [float(v) for v in intrinsics.split(",")]
         except ValueError:
-            raise ValueError(f"--intrinsics must be numbers separated by commas or a COLMAP "
-                             f"model folder, got {intrinsics!r}") from None
+            raise SeacolourError(f"--intrinsics must be numbers separated by commas or a COLMAP "
+                                 f"model folder, got {intrinsics!r}") from None
     with staged_progress() as stage:
         current: dict[str, Callable[[int, int], None]] = {}
 
@@ -893,10 +902,12 @@ def _image_sets(texts: list[str]) -> dict[str, Path]:
     """
     sets: dict[str, Path] = {}
     for text in texts:
-        name, _, folder = text.rpartition("=")
+        name, sep, folder = text.rpartition("=")
         if not folder:
             raise _Exit(f"--images {text!r}: no folder after '='")
         path = Path(folder)
+        if sep and not name:
+            raise _Exit(f"--images {text!r}: no set name before '='")
         name = name or path.name
         if name in sets:
             raise _Exit(f"--images: image set name {name!r} given twice ({sets[name]} and "

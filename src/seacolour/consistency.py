@@ -70,6 +70,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.errors import SeacolourError
 from seacolour.evaluate import RANGE_TOLERANCE, PointStats, sample_bilinear
 from seacolour.guard import check_output_folder, check_outputs, output_lock
 from seacolour.progress import Progress
@@ -220,7 +221,7 @@ class VertexMap:
 def _check_min_views(min_views: object) -> None:
     if isinstance(min_views, bool) or not isinstance(min_views, (int, np.integer)) \
             or min_views < 2:
-        raise ValueError(f"min_views must be an integer >= 2, got {min_views!r}")
+        raise SeacolourError(f"min_views must be an integer >= 2, got {min_views!r}")
 
 
 def _fraction_lower(a: np.ndarray, b: np.ndarray) -> float:
@@ -258,8 +259,8 @@ def region_variance(grid: VertexMap, stats: PointStats, min_views: int = DEFAULT
         than :data:`MIN_REGION_VERTICES` of them or no texture (``relative``).
     """
     if len(stats) != len(grid.cell):
-        raise ValueError(f"stats has {len(stats)} points but the grid {len(grid.cell)} "
-                         "vertices")
+        raise SeacolourError(f"stats has {len(stats)} points but the grid {len(grid.cell)} "
+                             "vertices")
     _check_min_views(min_views)
     counted = stats.count >= min_views
     per_vertex = stats.variance(ddof=1)
@@ -309,15 +310,15 @@ def compare_regions(vertices: np.ndarray, stats: Mapping[str, PointStats],
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     if vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ValueError(f"vertices must be a (V, 3) array, got shape {vertices.shape}")
+        raise SeacolourError(f"vertices must be a (V, 3) array, got shape {vertices.shape}")
     for name, item in stats.items():
         if not isinstance(item, PointStats) or len(item) != len(vertices):
-            raise ValueError(f"stats of {name!r} must be a PointStats of {len(vertices)} "
-                             f"points, got {item!r:.60}")
+            raise SeacolourError(f"stats of {name!r} must be a PointStats of {len(vertices)} "
+                                 f"points, got {item!r:.60}")
     rows = []
     for n in cells:
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-            raise ValueError(f"cells must hold positive integers, got {n!r}")
+            raise SeacolourError(f"cells must hold positive integers, got {n!r}")
         grid = VertexMap.of(vertices, int(n))
         both = {name: region_variance(grid, item, min_views) for name, item in stats.items()}
         row: dict = {"cells": int(n), "size": grid.cell_size}
@@ -572,12 +573,12 @@ def _finite(value: float) -> float | None:
 
 def _check_sets(image_sets: Mapping[str, str | os.PathLike]) -> dict[str, Path]:
     if not isinstance(image_sets, Mapping) or not image_sets:
-        raise ValueError("image_sets must be a non-empty dict of name -> images folder")
+        raise SeacolourError("image_sets must be a non-empty dict of name -> images folder")
     sets: dict[str, Path] = {}
     for name, folder in image_sets.items():
         if not isinstance(name, str) or not _NAME.match(name):
-            raise ValueError(f"image set name {name!r} must be letters, digits, '.', '_' or "
-                             "'-' (it names the output mesh)")
+            raise SeacolourError(f"image set name {name!r} must be letters, digits, '.', '_' or "
+                                 "'-' (it names the output mesh)")
         sets[name] = Path(folder)
     return sets
 
@@ -642,7 +643,7 @@ def consistency_survey(survey: str | os.PathLike,
     _check_min_views(min_views)
     if isinstance(map_cells, bool) or not isinstance(map_cells, (int, np.integer)) \
             or not 4 <= map_cells <= 4096:
-        raise ValueError(f"map_cells must be an integer from 4 to 4096, got {map_cells!r}")
+        raise SeacolourError(f"map_cells must be an integer from 4 to 4096, got {map_cells!r}")
     out_dir = Path(out_dir)
     meshes = {name: out_dir / f"{name}.ply" for name in sets}
     outputs = [*meshes.values(), out_dir / MAP_NAME, out_dir / VIEWS_MAP_NAME,

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from seacolour.errors import SeacolourError
 from seacolour.exposure import ExposureFit
 from seacolour.fit import (
     STD_FLOOR,
@@ -124,14 +125,14 @@ class CorrectionParams:
             object.__setattr__(self, name, value)
 
         if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+            raise SeacolourError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         mean, std = check_target(self.target_mean, self.target_std)
         put("target_mean", mean)
         put("target_std", std)
         for name in ("height", "width"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+                raise SeacolourError(f"{name} must be a positive integer, got {value!r}")
             put(name, int(value))
         size = (self.height, self.width, 3)
         for name, shape, dtype in (("global_mean", (3,), np.float64),
@@ -141,37 +142,38 @@ class CorrectionParams:
             value = getattr(self, name)
             if not isinstance(value, np.ndarray) or value.shape != shape:
                 got = value.shape if isinstance(value, np.ndarray) else type(value).__name__
-                raise ValueError(f"{name} must be an array of shape {shape}, got {got}")
+                raise SeacolourError(f"{name} must be an array of shape {shape}, got {got}")
             value = np.ascontiguousarray(value, dtype=dtype)
             if not np.isfinite(value).all():
-                raise ValueError(f"{name} has non-finite values")
+                raise SeacolourError(f"{name} has non-finite values")
             if name.endswith("std"):
                 # Floor the spread once here: a gain sigma_y / sigma_x stays finite.
                 value = np.maximum(value, dtype(STD_FLOOR))
             put(name, value)
         if self.exposure is not None and not isinstance(self.exposure, ExposureFit):
-            raise ValueError(f"exposure must be an ExposureFit, got "
-                             f"{type(self.exposure).__name__}")
+            raise SeacolourError(f"exposure must be an ExposureFit, got "
+                                 f"{type(self.exposure).__name__}")
         for name in ("samples", "survey", "selection"):
             if not isinstance(getattr(self, name), dict):
-                raise ValueError(f"{name} must be a dict, got {type(getattr(self, name)).__name__}")
+                got = type(getattr(self, name)).__name__
+                raise SeacolourError(f"{name} must be a dict, got {got}")
         fit = self.fit
         if fit is not None:
             if not isinstance(fit, AttenuationFit):
-                raise ValueError(f"fit must be an AttenuationFit, got {type(fit).__name__}")
+                raise SeacolourError(f"fit must be an AttenuationFit, got {type(fit).__name__}")
             if (fit.height, fit.width) != (self.height, self.width):
-                raise ValueError(f"fit is for {fit.width}x{fit.height} images, parameters for "
-                                 f"{self.width}x{self.height}")
+                raise SeacolourError(f"fit is for {fit.width}x{fit.height} images, parameters for "
+                                     f"{self.width}x{self.height}")
         elif self.mode == "attenuation":
-            raise ValueError("mode 'attenuation' needs a fit (AttenuationFit)")
+            raise SeacolourError("mode 'attenuation' needs a fit (AttenuationFit)")
         if self.multiview is not None:
             if not isinstance(self.multiview, MultiviewFit):
-                raise ValueError(f"multiview must be a MultiviewFit, got "
-                                 f"{type(self.multiview).__name__}")
+                raise SeacolourError(f"multiview must be a MultiviewFit, got "
+                                     f"{type(self.multiview).__name__}")
             if (self.multiview.height, self.multiview.width) != (self.height, self.width):
-                raise ValueError("multiview fit is for another image size")
+                raise SeacolourError("multiview fit is for another image size")
         elif self.mode == "multiview":
-            raise ValueError("mode 'multiview' needs a multiview fit (MultiviewFit)")
+            raise SeacolourError("mode 'multiview' needs a multiview fit (MultiviewFit)")
         if fit is not None:
             h, w, g = self.height, self.width, fit.grid
             a_star, b, c, sigma_r = upsample_fit(fit)
@@ -300,9 +302,9 @@ def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
         (over pixels and channels) and of the range samples per grid cell.
     """
     if not isinstance(stats, SurveyStats):
-        raise ValueError(f"stats must be a SurveyStats, got {type(stats).__name__}")
+        raise SeacolourError(f"stats must be a SurveyStats, got {type(stats).__name__}")
     if mode not in MODES:
-        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+        raise SeacolourError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     g_mean, g_std = global_moments(stats)
     natural = natural_target(g_mean, g_std)
     is_natural = target_std is None
@@ -310,12 +312,12 @@ def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
     target_std = natural[1] if target_std is None else target_std
     check_target(target_mean, target_std)
     if fit is not None and fit_options:
-        raise ValueError("pass either fit or fit_options, not both")
+        raise SeacolourError("pass either fit or fit_options, not both")
     if fit is None and mode == "attenuation":
         fit = fit_attenuation(stats, **(fit_options or {}))
     if fit is not None and (fit.height, fit.width, fit.grid) != (stats.height, stats.width,
                                                                  stats.grid):
-        raise ValueError("fit does not belong to stats (image size or grid differ)")
+        raise SeacolourError("fit does not belong to stats (image size or grid differ)")
     p_mean, p_std = pixel_moments(stats)
     samples = {
         "images": stats.n_images,
@@ -460,24 +462,24 @@ def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: Correcti
         ``(H, W, 3)`` float32 in [0, 1]: clipped, never NaN or inf (a NaN input becomes 0).
     """
     if not isinstance(params, CorrectionParams):
-        raise ValueError(f"params must be a CorrectionParams, got {type(params).__name__}")
+        raise SeacolourError(f"params must be a CorrectionParams, got {type(params).__name__}")
     h, w = params.height, params.width
     if not isinstance(image, np.ndarray):
-        raise ValueError(f"image must be a numpy array, got {type(image).__name__}")
+        raise SeacolourError(f"image must be a numpy array, got {type(image).__name__}")
     if image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"image must have shape (H, W, 3), got {image.shape}")
+        raise SeacolourError(f"image must have shape (H, W, 3), got {image.shape}")
     if image.shape[:2] != (h, w):
-        raise ValueError(f"image is {image.shape[1]}x{image.shape[0]} (width x height) but "
-                         f"the parameters are for {w}x{h} images")
+        raise SeacolourError(f"image is {image.shape[1]}x{image.shape[0]} (width x height) but "
+                             f"the parameters are for {w}x{h} images")
     if image.dtype not in (np.float32, np.float64):
-        raise ValueError(f"image must be float32 (or float64), got dtype {image.dtype}")
+        raise SeacolourError(f"image must be float32 (or float64), got dtype {image.dtype}")
     if ranges is not None:
         ranges = check_ranges("ranges", ranges, h, w)
     mode_mean, mode_std = params.mode_target()
     mu_y, sigma_y = check_target(mode_mean if target_mean is None else target_mean,
                                  mode_std if target_std is None else target_std)
     if not (isinstance(gain, (int, float, np.floating)) and math.isfinite(gain) and gain > 0):
-        raise ValueError(f"gain must be a finite number > 0, got {gain!r}")
+        raise SeacolourError(f"gain must be a finite number > 0, got {gain!r}")
     image = np.ascontiguousarray(image)
     if gain != 1.0:
         image = image / np.float32(gain)
@@ -492,7 +494,7 @@ def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: Correcti
     if params.mode == "multiview" and ranges is not None and rays is not None:
         rays = np.asarray(rays)
         if rays.shape != (h, w, 3):
-            raise ValueError(f"rays must have shape {(h, w, 3)}, got {rays.shape}")
+            raise SeacolourError(f"rays must have shape {(h, w, 3)}, got {rays.shape}")
         physical = correct_multiview(image, ranges, rays, params.multiview, mu_y, sigma_y,
                                      stem=stem)
         _correct_pixelwise(image, _DUMMY_RANGES, False, _DUMMY_MAP, _DUMMY_MAP, _DUMMY_MAP,

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.errors import SeacolourError
 from seacolour.evaluate import PointStats, inconsistency_index
 from seacolour.survey.io import SurveyError
 
@@ -84,11 +85,11 @@ class Tracks:
     def __post_init__(self) -> None:
         m = len(self.point)
         if self.image.shape != (m,) or self.uv.shape != (m, 2):
-            raise ValueError("point, image and uv must describe the same observations")
+            raise SeacolourError("point, image and uv must describe the same observations")
         if m and (self.point.min() < 0 or self.point.max() >= len(self.held_out)):
-            raise ValueError("point indices must lie in 0 .. len(held_out) - 1")
+            raise SeacolourError("point indices must lie in 0 .. len(held_out) - 1")
         if m and (self.image.min() < 0 or self.image.max() >= len(self.names)):
-            raise ValueError("image indices must lie in 0 .. len(names) - 1")
+            raise SeacolourError("image indices must lie in 0 .. len(names) - 1")
 
     @property
     def n_points(self) -> int:
@@ -101,7 +102,7 @@ class Tracks:
     def in_image(self, name: str, part: str = "all") -> np.ndarray:
         """Indices of the observations in image ``name``; ``part`` is all, fit or held_out."""
         if part not in ("all", "fit", "held_out"):
-            raise ValueError(f"part must be 'all', 'fit' or 'held_out', got {part!r}")
+            raise SeacolourError(f"part must be 'all', 'fit' or 'held_out', got {part!r}")
         try:
             index = self.names.index(name)
         except ValueError:
@@ -133,9 +134,9 @@ def split_tracks(n_points: int, fraction: float = HELD_OUT_FRACTION, seed: int =
     """
     if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) \
             or n_points < 0:
-        raise ValueError(f"n_points must be a non-negative integer, got {n_points!r}")
+        raise SeacolourError(f"n_points must be a non-negative integer, got {n_points!r}")
     if not 0.0 < float(fraction) < 1.0:
-        raise ValueError(f"fraction must be between 0 and 1 (exclusive), got {fraction!r}")
+        raise SeacolourError(f"fraction must be between 0 and 1 (exclusive), got {fraction!r}")
     held = np.zeros(n_points, bool)
     order = np.random.default_rng(seed).permutation(n_points)
     held[order[:int(round(fraction * n_points))]] = True
@@ -173,7 +174,7 @@ def read_tracks(folder: str | os.PathLike, *, min_views: int = 2,
                           "correspondence measures need the SfM tracks")
     if isinstance(min_views, bool) or not isinstance(min_views, (int, np.integer)) \
             or min_views < 2:
-        raise ValueError(f"min_views must be an integer >= 2, got {min_views!r}")
+        raise SeacolourError(f"min_views must be an integer >= 2, got {min_views!r}")
     try:
         rec = pycolmap.Reconstruction(str(folder))
     except Exception as exc:
@@ -308,7 +309,7 @@ def track_inconsistency(samples: TrackSamples | PointStats, *, min_views: int = 
     if mask is not None:
         mask = np.asarray(mask, bool)
         if mask.shape != (len(stats),):
-            raise ValueError(f"mask must have shape {(len(stats),)}, got {mask.shape}")
+            raise SeacolourError(f"mask must have shape {(len(stats),)}, got {mask.shape}")
         stats = PointStats(stats.count[mask], stats.sum[mask], stats.sumsq[mask])
     return inconsistency_index(stats, min_views)
 
@@ -354,8 +355,8 @@ def structure_kept(raw: np.ndarray, corrected: np.ndarray, *, max_side: int = 10
     raw = np.asarray(raw)
     corrected = np.asarray(corrected)
     if raw.shape != corrected.shape or raw.ndim != 3 or raw.shape[2] != 3:
-        raise ValueError(f"raw and corrected must be (H, W, 3) arrays of one shape, got "
-                         f"{raw.shape} and {corrected.shape}")
+        raise SeacolourError(f"raw and corrected must be (H, W, 3) arrays of one shape, got "
+                             f"{raw.shape} and {corrected.shape}")
     a = _high_pass_log(raw, max_side).ravel().astype(np.float64)
     b = _high_pass_log(corrected, max_side).ravel().astype(np.float64)
     a -= a.mean()

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.errors import SeacolourError
 from seacolour.progress import Progress
 from seacolour.sfm.mesh import check_mesh
 from seacolour.sfm.model import View
@@ -84,12 +85,12 @@ def _generator(rng: np.random.Generator | int | None) -> np.random.Generator:
         return rng
     if rng is None or isinstance(rng, (int, np.integer)):
         return np.random.default_rng(rng)
-    raise ValueError(f"rng must be a numpy Generator, an int seed or None, got {rng!r}")
+    raise SeacolourError(f"rng must be a numpy Generator, an int seed or None, got {rng!r}")
 
 
 def _check_count(name: str, n: int) -> int:
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"{name} must be a positive integer, got {n!r}")
+        raise SeacolourError(f"{name} must be a positive integer, got {n!r}")
     return int(n)
 
 
@@ -128,7 +129,7 @@ def sample_surface_points(vertices: np.ndarray, faces: np.ndarray, n: int,
     areas = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
     total = areas.sum()
     if not total > 0:
-        raise ValueError("faces: the mesh has zero surface area")
+        raise SeacolourError("faces: the mesh has zero surface area")
     face = rng.choice(len(faces), size=n, p=areas / total).astype(np.int64)
     # Uniform barycentric coordinates: the square root makes the density flat over the triangle
     # instead of piling up at vertex a.
@@ -179,7 +180,7 @@ def backproject_points(views: Sequence[View],
     n = _check_count("n", n)
     views = list(views)
     if not views:
-        raise ValueError("views must not be empty")
+        raise SeacolourError("views must not be empty")
     rng = _generator(rng)
     chunks: list[np.ndarray] = []
     sources: list[np.ndarray] = []
@@ -194,8 +195,8 @@ def backproject_points(views: Sequence[View],
         ranges = np.asarray(ranges)
         cam = view.camera
         if ranges.shape != (cam.height, cam.width):
-            raise ValueError(f"range map of {view.name} has shape {ranges.shape}, expected "
-                             f"{(cam.height, cam.width)} from its camera")
+            raise SeacolourError(f"range map of {view.name} has shape {ranges.shape}, expected "
+                                 f"{(cam.height, cam.width)} from its camera")
         flat = ranges.reshape(-1)
         with np.errstate(invalid="ignore"):
             known = np.flatnonzero(np.isfinite(flat) & (flat > 0))
@@ -212,7 +213,7 @@ def backproject_points(views: Sequence[View],
         sources.append(np.full(len(pick), index, dtype=np.int64))
         remaining -= len(pick)
     if not chunks:
-        raise ValueError("range_maps_loader: no view has a pixel of known range")
+        raise SeacolourError("range_maps_loader: no view has a pixel of known range")
     return np.concatenate(chunks), np.concatenate(sources)
 
 
@@ -247,18 +248,18 @@ class PointStats:
         self.sum = np.asarray(self.sum, dtype=np.float64)
         self.sumsq = np.asarray(self.sumsq, dtype=np.float64)
         if self.count.ndim != 1:
-            raise ValueError(f"count must be a 1-D array, got shape {self.count.shape}")
+            raise SeacolourError(f"count must be a 1-D array, got shape {self.count.shape}")
         expected = (len(self.count), self.sum.shape[1] if self.sum.ndim == 2 else -1)
         if self.sum.shape != expected or self.sumsq.shape != expected:
-            raise ValueError(f"sum and sumsq must both have shape (N, C) with N = "
-                             f"{len(self.count)}, got {self.sum.shape} and {self.sumsq.shape}")
+            raise SeacolourError(f"sum and sumsq must both have shape (N, C) with N = "
+                                 f"{len(self.count)}, got {self.sum.shape} and {self.sumsq.shape}")
 
     @classmethod
     def zeros(cls, n_points: int, channels: int = 3) -> PointStats:
         """Empty statistics for ``n_points`` points."""
         if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) \
                 or n_points < 0:
-            raise ValueError(f"n_points must be a non-negative integer, got {n_points!r}")
+            raise SeacolourError(f"n_points must be a non-negative integer, got {n_points!r}")
         _check_count("channels", channels)
         return cls(np.zeros(n_points, np.int64), np.zeros((n_points, channels)),
                    np.zeros((n_points, channels)))
@@ -283,8 +284,8 @@ class PointStats:
         index = np.asarray(index, dtype=np.int64)
         samples = np.asarray(samples, dtype=np.float64)
         if samples.shape != (len(index), self.channels):
-            raise ValueError(f"samples must have shape {(len(index), self.channels)}, "
-                             f"got {samples.shape}")
+            raise SeacolourError(f"samples must have shape {(len(index), self.channels)}, "
+                                 f"got {samples.shape}")
         # Plain fancy-index updates are only right for unique indices; that holds per image.
         self.count[index] += 1
         self.sum[index] += samples
@@ -294,8 +295,8 @@ class PointStats:
         if not isinstance(other, PointStats):
             return NotImplemented
         if self.sum.shape != other.sum.shape:
-            raise ValueError(f"cannot add PointStats of shapes {self.sum.shape} and "
-                             f"{other.sum.shape}")
+            raise SeacolourError(f"cannot add PointStats of shapes {self.sum.shape} and "
+                                 f"{other.sum.shape}")
         return PointStats(self.count + other.count, self.sum + other.sum,
                           self.sumsq + other.sumsq)
 
@@ -344,14 +345,14 @@ def visible_points(points: np.ndarray, view: View, ranges: np.ndarray,
     """
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+        raise SeacolourError(f"points must have shape (N, 3), got {points.shape}")
     ranges = np.asarray(ranges)
     height, width = view.camera.height, view.camera.width
     if ranges.shape != (height, width):
-        raise ValueError(f"ranges must have the camera's shape {(height, width)}, "
-                         f"got {ranges.shape}")
+        raise SeacolourError(f"ranges must have the camera's shape {(height, width)}, "
+                             f"got {ranges.shape}")
     if not tolerance > 0:
-        raise ValueError(f"tolerance must be positive, got {tolerance!r}")
+        raise SeacolourError(f"tolerance must be positive, got {tolerance!r}")
     uv, distance = view.project(points)
     with np.errstate(invalid="ignore"):
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
@@ -414,7 +415,7 @@ def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     image = np.asarray(image)
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
     if image.ndim not in (2, 3):
-        raise ValueError(f"image must have shape (H, W) or (H, W, C), got {image.shape}")
+        raise SeacolourError(f"image must have shape (H, W) or (H, W, C), got {image.shape}")
     x0, y0, x1, y1, fx, fy = bilinear_corners(uv, *image.shape[:2])
     if image.ndim == 3:
         fx = fx[:, None]
@@ -450,10 +451,10 @@ def accumulate_view(stats: PointStats, points: np.ndarray, view: View, image: np
     """
     image = np.asarray(image)
     if len(stats) != len(points):
-        raise ValueError(f"stats holds {len(stats)} points but points has {len(points)}")
+        raise SeacolourError(f"stats holds {len(stats)} points but points has {len(points)}")
     expected = (view.camera.height, view.camera.width, stats.channels)
     if image.shape != expected:
-        raise ValueError(f"image must have shape {expected}, got {image.shape}")
+        raise SeacolourError(f"image must have shape {expected}, got {image.shape}")
     index, uv = visible_points(points, view, ranges, tolerance)
     stats.add(index, sample_bilinear(image, uv))
     return len(index)
@@ -499,13 +500,13 @@ def inconsistency_index(point_stats: PointStats, min_views: int = 3
         image set would otherwise score a perfect 0.
     """
     if not isinstance(point_stats, PointStats):
-        raise ValueError(f"point_stats must be a PointStats, got {type(point_stats).__name__}")
+        raise SeacolourError(f"point_stats must be a PointStats, got {type(point_stats).__name__}")
     if point_stats.channels != len(CHANNELS):
-        raise ValueError(f"point_stats must have 3 channels (R, G, B), got "
-                         f"{point_stats.channels}")
+        raise SeacolourError(f"point_stats must have 3 channels (R, G, B), got "
+                             f"{point_stats.channels}")
     if isinstance(min_views, bool) or not isinstance(min_views, (int, np.integer)) \
             or min_views < 2:
-        raise ValueError(f"min_views must be an integer >= 2, got {min_views!r}")
+        raise SeacolourError(f"min_views must be an integer >= 2, got {min_views!r}")
     keep = point_stats.count >= min_views
     kept = int(keep.sum())
     if kept == 0:
@@ -521,8 +522,8 @@ def inconsistency_index(point_stats: PointStats, min_views: int = 3
     flat = total <= NO_SPREAD
     if flat.any():
         names = ", ".join(c for c, f in zip(CHANNELS, flat, strict=True) if f)
-        raise ValueError(f"the samples have no spread in channel {names} (a constant image "
-                         "cannot be scored for consistency)")
+        raise SeacolourError(f"the samples have no spread in channel {names} (a constant image "
+                             "cannot be scored for consistency)")
     return _channel_dict(within / total), kept
 
 
@@ -560,10 +561,10 @@ class AlbedoSums:
         albedo = np.asarray(albedo)
         channels = len(self.n)
         if image.ndim != 3 or image.shape[2] != channels:
-            raise ValueError(f"image must have shape (H, W, {channels}), got {image.shape}")
+            raise SeacolourError(f"image must have shape (H, W, {channels}), got {image.shape}")
         if albedo.shape != image.shape:
-            raise ValueError(f"albedo must have the image's shape {image.shape}, "
-                             f"got {albedo.shape}")
+            raise SeacolourError(f"albedo must have the image's shape {image.shape}, "
+                                 f"got {albedo.shape}")
         x = albedo.reshape(-1, channels)
         y = image.reshape(-1, channels)
         # Channel by channel: reductions along a length-3 axis are slow on 1.4M pixels.
@@ -608,9 +609,9 @@ def albedo_r2(sums: AlbedoSums) -> dict[str, float]:
         ``{"R", "G", "B", "mean"}``; a channel with no variance (or no pixels) scores 0.0.
     """
     if not isinstance(sums, AlbedoSums):
-        raise ValueError(f"sums must be an AlbedoSums, got {type(sums).__name__}")
+        raise SeacolourError(f"sums must be an AlbedoSums, got {type(sums).__name__}")
     if len(sums.n) != len(CHANNELS):
-        raise ValueError(f"sums must have 3 channels (R, G, B), got {len(sums.n)}")
+        raise SeacolourError(f"sums must have 3 channels (R, G, B), got {len(sums.n)}")
     n = np.maximum(sums.n, 1.0)
     cxx = sums.sxx - sums.sx ** 2 / n
     cyy = sums.syy - sums.sy ** 2 / n
@@ -638,8 +639,8 @@ class ChannelSums:
         """Add every pixel of one ``(H, W, C)`` image (in place)."""
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != len(self.total):
-            raise ValueError(f"image must have shape (H, W, {len(self.total)}), "
-                             f"got {image.shape}")
+            raise SeacolourError(f"image must have shape (H, W, {len(self.total)}), "
+                                 f"got {image.shape}")
         flat = image.reshape(-1, image.shape[2])
         self.n += len(flat)
         self.total += [flat[:, c].sum(dtype=np.float64) for c in range(flat.shape[1])]
@@ -651,9 +652,9 @@ def colour_cast(sums: ChannelSums) -> float:
     0 for a grey-balanced image set; a black set (mean 0) also scores 0.
     """
     if not isinstance(sums, ChannelSums):
-        raise ValueError(f"sums must be a ChannelSums, got {type(sums).__name__}")
+        raise SeacolourError(f"sums must be a ChannelSums, got {type(sums).__name__}")
     if sums.n == 0:
-        raise ValueError("sums holds no pixels")
+        raise SeacolourError("sums holds no pixels")
     means = sums.total / sums.n
     centre = means.mean()
     return float((means.max() - means.min()) / centre) if centre > 0 else 0.0

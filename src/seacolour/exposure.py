@@ -22,6 +22,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from seacolour.errors import SeacolourError
+
 __all__ = ["ExposureFit", "exposure_from_values", "fit_exposure"]
 
 _DARK = 2.0 / 255.0  # below: log luminance is mostly noise and quantisation
@@ -125,7 +127,7 @@ class ExposureFit:
         gains = {str(k): float(v) for k, v in dict(data.get("gains") or {}).items()}
         free = {str(k): float(v) for k, v in dict(data.get("free_gains") or {}).items()}
         if not all(np.isfinite(v) and v > 0 for v in (*gains.values(), *free.values())):
-            raise ValueError("exposure gains must be finite and positive")
+            raise SeacolourError("exposure gains must be finite and positive")
         return cls(gains, str(data.get("source", "none")), int(data.get("observations", 0)),
                    float(data.get("residual", 0.0)),
                    tuple(str(s) for s in data.get("unconstrained", ())),
@@ -252,7 +254,7 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
     stems = list(stems)
     if values.ndim != 2 or values.shape[1] != 3 or values.shape[0] != len(point) \
             or len(image) != len(point):
-        raise ValueError("values must be (M, 3) with one point and image index per row")
+        raise SeacolourError("values must be (M, 3) with one point and image index per row")
     usable = (np.isfinite(values).all(axis=1) & (values.max(axis=1) < _BRIGHT))
     y = values @ np.array([0.2126, 0.7152, 0.0722])
     usable &= y > _DARK

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
+from seacolour.errors import SeacolourError
 from seacolour.stats import SurveyStats, global_moments, pixel_moments
 
 Mapper = Callable[[Callable, Sequence], Sequence]
@@ -70,12 +71,12 @@ def check_target(target_mean: float, target_std: float) -> tuple[float, float]:
     try:
         mean, std = float(target_mean), float(target_std)
     except (TypeError, ValueError):
-        raise ValueError(f"target_mean and target_std must be numbers, got "
-                         f"{target_mean!r}, {target_std!r}") from None
+        raise SeacolourError(f"target_mean and target_std must be numbers, got "
+                             f"{target_mean!r}, {target_std!r}") from None
     if not math.isfinite(mean):
-        raise ValueError(f"target_mean must be finite, got {target_mean!r}")
+        raise SeacolourError(f"target_mean must be finite, got {target_mean!r}")
     if not (math.isfinite(std) and std > 0):
-        raise ValueError(f"target_std must be finite and > 0, got {target_std!r}")
+        raise SeacolourError(f"target_std must be finite and > 0, got {target_std!r}")
     return mean, std
 
 
@@ -201,7 +202,7 @@ class AttenuationFit:
         for name in ("height", "width", "grid"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+                raise SeacolourError(f"{name} must be a positive integer, got {value!r}")
         shape = (-(-self.height // self.grid), -(-self.width // self.grid), 3)
         for name, dtype, shp in (("a_star", np.float32, shape), ("b", np.float32, shape),
                                  ("c", np.float32, shape), ("sigma_r", np.float32, shape),
@@ -211,19 +212,19 @@ class AttenuationFit:
             if not isinstance(value, np.ndarray) or value.shape != shp or value.dtype != dtype:
                 got = (f"{value.dtype} array of shape {value.shape}"
                        if isinstance(value, np.ndarray) else type(value).__name__)
-                raise ValueError(f"{name} must be a {np.dtype(dtype)} array of shape {shp}, "
-                                 f"got {got}")
+                raise SeacolourError(f"{name} must be a {np.dtype(dtype)} array of shape {shp}, "
+                                     f"got {got}")
             if value.dtype.kind == "f" and not np.isfinite(value).all():
-                raise ValueError(f"{name} has non-finite values")
+                raise SeacolourError(f"{name} has non-finite values")
         if (self.a_star <= 0).any() or (self.sigma_r <= 0).any():
-            raise ValueError("a_star and sigma_r must be > 0")
+            raise SeacolourError("a_star and sigma_r must be > 0")
         if (self.b < 0).any():
-            raise ValueError("b must be >= 0")
+            raise SeacolourError("b must be >= 0")
         if self.reason.max(initial=0) >= len(REASONS):
-            raise ValueError(f"reason holds unknown codes (max {int(self.reason.max())})")
+            raise SeacolourError(f"reason holds unknown codes (max {int(self.reason.max())})")
         edges = np.asarray(self.edges, dtype=np.float64)
         if edges.ndim != 1 or edges.size < 2 or not (np.diff(edges) > 0).all():
-            raise ValueError(f"edges must be strictly increasing, got {self.edges!r}")
+            raise SeacolourError(f"edges must be strictly increasing, got {self.edges!r}")
         object.__setattr__(self, "edges", edges)
 
     @property
@@ -1026,9 +1027,9 @@ def fit_attenuation(stats: SurveyStats, *, share: str = "image",
         Parameters at the grid resolution of ``stats``; finite everywhere.
     """
     if not isinstance(stats, SurveyStats):
-        raise ValueError(f"stats must be a SurveyStats, got {type(stats).__name__}")
+        raise SeacolourError(f"stats must be a SurveyStats, got {type(stats).__name__}")
     if share not in SHARES:
-        raise ValueError(f"share must be one of {', '.join(SHARES)}, got {share!r}")
+        raise SeacolourError(f"share must be one of {', '.join(SHARES)}, got {share!r}")
     hc, wc = stats.cell_shape
     n_cells = hc * wc
     nb = stats.bins
@@ -1041,28 +1042,29 @@ def fit_attenuation(stats: SurveyStats, *, share: str = "image",
         b_bounds = (0.0, B_RANGE_MAX / mean_range)
     b_lo, b_hi = _check_bounds("b_bounds", b_bounds)
     if b_lo < 0:
-        raise ValueError(f"b_bounds must be >= 0, got {b_bounds!r}")
+        raise SeacolourError(f"b_bounds must be >= 0, got {b_bounds!r}")
     c_lo, c_hi = _check_bounds("c_bounds", c_bounds)
     for name, value in (("min_count", min_count), ("min_bins", min_bins),
                         ("search_points", search_points)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            raise SeacolourError(f"{name} must be a positive integer, got {value!r}")
     if search_points < 3:
-        raise ValueError(f"search_points must be >= 3, got {search_points!r}")
+        raise SeacolourError(f"search_points must be >= 3, got {search_points!r}")
     if min_bins < 3:
-        raise ValueError(f"min_bins must be >= 3 (the model has 3 parameters), got {min_bins!r}")
+        raise SeacolourError(f"min_bins must be >= 3 (the model has 3 parameters), got "
+                             f"{min_bins!r}")
     if min_spread is None:
         min_spread = MIN_SPREAD_SHARE * mean_range
     for name, value in (("min_spread", min_spread), ("min_r2", min_r2)):
         if isinstance(value, bool) or not (isinstance(value, (int, float, np.integer,
                                                               np.floating))
                                            and math.isfinite(value)):
-            raise ValueError(f"{name} must be a finite number, got {value!r}")
+            raise SeacolourError(f"{name} must be a finite number, got {value!r}")
     if min_spread < 0:
-        raise ValueError(f"min_spread must be >= 0, got {min_spread!r}")
+        raise SeacolourError(f"min_spread must be >= 0, got {min_spread!r}")
     if isinstance(row_chunk, bool) or not isinstance(row_chunk, (int, np.integer)) \
             or row_chunk < 1:
-        raise ValueError(f"row_chunk must be a positive integer, got {row_chunk!r}")
+        raise SeacolourError(f"row_chunk must be a positive integer, got {row_chunk!r}")
     kernel_args = (b_lo, b_hi, c_lo, c_hi, int(search_points), float(min_count),
                    int(min_bins), float(min_spread), float(min_r2))
     moments = stats.bin_moments.reshape(n_cells, nb, 9)
@@ -1121,9 +1123,9 @@ def _check_bounds(name: str, bounds: object) -> tuple[float, float]:
     try:
         lo, hi = (float(v) for v in bounds)  # type: ignore[union-attr]
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a pair of numbers, got {bounds!r}") from None
+        raise SeacolourError(f"{name} must be a pair of numbers, got {bounds!r}") from None
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-        raise ValueError(f"{name} must be finite with lo < hi, got {bounds!r}")
+        raise SeacolourError(f"{name} must be finite with lo < hi, got {bounds!r}")
     return lo, hi
 
 
@@ -1206,20 +1208,20 @@ def upsample_params(params: np.ndarray, grid: int, height: int, width: int,
     """
     for name, value in (("grid", grid), ("height", height), ("width", width)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            raise SeacolourError(f"{name} must be a positive integer, got {value!r}")
     params = np.asarray(params)
     hc, wc = -(-height // grid), -(-width // grid)
     if params.ndim not in (2, 3) or params.shape[:2] != (hc, wc):
-        raise ValueError(f"params must have shape ({hc}, {wc}[, C]) for {width}x{height} "
-                         f"images on grid {grid}, got {params.shape}")
+        raise SeacolourError(f"params must have shape ({hc}, {wc}[, C]) for {width}x{height} "
+                             f"images on grid {grid}, got {params.shape}")
     if params.dtype.kind not in "iuf":
-        raise ValueError(f"params must be numeric, got dtype {params.dtype}")
+        raise SeacolourError(f"params must be numeric, got dtype {params.dtype}")
     dtype = np.float32 if params.dtype == np.float32 else np.float64
     if valid is not None:
         valid = np.asarray(valid)
         if valid.shape != params.shape or valid.dtype != np.bool_:
-            raise ValueError(f"valid must be a bool array of shape {params.shape}, got "
-                             f"{valid.dtype} array of shape {valid.shape}")
+            raise SeacolourError(f"valid must be a bool array of shape {params.shape}, got "
+                                 f"{valid.dtype} array of shape {valid.shape}")
     if grid == 1:
         # Cell centres are the pixels themselves.
         return np.ascontiguousarray(params, dtype=dtype).copy()
@@ -1269,7 +1271,7 @@ def upsample_fit(fit: AttenuationFit) -> tuple[np.ndarray, np.ndarray, np.ndarra
         ``(height, width, 3)`` float32 each, finite.
     """
     if not isinstance(fit, AttenuationFit):
-        raise ValueError(f"fit must be an AttenuationFit, got {type(fit).__name__}")
+        raise SeacolourError(f"fit must be an AttenuationFit, got {type(fit).__name__}")
     h, w, g = fit.height, fit.width, fit.grid
     maps = (fit.a_star, fit.b, fit.c, fit.sigma_r)
     if g == 1:

@@ -28,7 +28,7 @@ from pathlib import Path
 from seacolour.errors import SeacolourError
 from seacolour.survey.io import WriteError
 
-__all__ = ["LOCK_NAME", "FolderBusyError", "OutputPathError", "check_output",
+__all__ = ["LOCK_NAME", "FolderBusyError", "OutputPathError", "check_not_in_use", "check_output",
            "check_output_folder", "check_outputs", "output_lock", "survey_inputs"]
 
 LOCK_NAME = ".seacolour.lock"
@@ -140,6 +140,10 @@ def check_output(path: str | os.PathLike, survey: object = None, *,
                 raise OutputPathError(f"{path}: refusing to replace an input file ({source})")
             raise OutputPathError(f"{path}: refusing to write {what} into an input folder "
                                   f"({source})")
+    if path.exists() and not path.is_symlink() and not (path.is_file() or path.is_dir()):
+        # a device (/dev/full) or a FIFO: the atomic rename would replace it by a file
+        raise OutputPathError(f"{path}: exists and is not a regular file; refusing to replace "
+                              "it")
     return path
 
 
@@ -178,6 +182,44 @@ def _holder(fd: int) -> str:
                 f"started {record.get('started', '?')}")
     except (OSError, ValueError, AttributeError):
         return "holder unknown"  # it has the lock but has not yet written who it is
+
+
+def check_not_in_use(folder: str | os.PathLike, depth: int = 2) -> None:
+    """Refuse a folder that a running job holds, or any folder below it to ``depth`` levels.
+
+    For a job that deletes a whole folder (``simulate --overwrite``): a ``fit`` holding
+    ``SURVEY/seacolour`` reads the images that would go.
+
+    Raises
+    ------
+    FolderBusyError
+        ``FOLDER: in use by another seacolour job (pid N, JOB, started TIME)``.
+    """
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no flock, nothing can be held
+        return
+    folder = Path(folder)
+    if not folder.is_dir():
+        return
+    patterns = [LOCK_NAME, *("/".join(["*"] * k + [LOCK_NAME]) for k in range(1, depth + 1))]
+    for pattern in patterns:
+        for lock in sorted(folder.glob(pattern)):
+            try:
+                fd = os.open(lock, os.O_RDONLY)
+            except OSError:
+                continue  # gone since (its job ended)
+            try:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except OSError as exc:
+                    if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                        raise FolderBusyError(f"{lock.parent}: in use by another seacolour "
+                                              f"job ({_holder(fd)})") from None
+                    raise
+                fcntl.flock(fd, fcntl.LOCK_UN)
+            finally:
+                os.close(fd)
 
 
 @contextmanager

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from seacolour.errors import SeacolourError
 from seacolour.survey.io import TEMP_PREFIX, write_bytes_atomic
 
 __all__ = ["Journal", "file_digest", "fingerprint", "read_skipped"]
@@ -83,7 +84,7 @@ class Journal:
         journal = cls(path, job)
         if existing and not overwrite:
             if journal._previous_job() != job:
-                raise ValueError(
+                raise SeacolourError(
                     f"{existing[0]} exists ({len(existing)} outputs would be replaced) and was "
                     "not made by this same job; pass overwrite=True (--overwrite) to replace "
                     "them")

@@ -35,6 +35,7 @@ import numpy as np
 
 import seacolour
 from seacolour.correct import MODES, CorrectionParams
+from seacolour.errors import SeacolourError
 from seacolour.exposure import ExposureFit
 from seacolour.fit import AttenuationFit
 from seacolour.multiview import MultiviewFit
@@ -54,16 +55,16 @@ def _json_safe(name: str, value: object) -> object:
     try:
         return json.loads(json.dumps(value, allow_nan=False))
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be JSON-serialisable (finite numbers, strings, lists, "
-                         f"dicts): {exc}") from None
+        raise SeacolourError(f"{name} must be JSON-serialisable (finite numbers, strings, lists, "
+                             f"dicts): {exc}") from None
 
 
 def model_bytes(params: CorrectionParams, *, survey: dict | None = None) -> bytes:
     """The model file's bytes for ``params`` (what :func:`save_model` writes)."""
     if not isinstance(params, CorrectionParams):
-        raise ValueError(f"model must be a CorrectionParams, got {type(params).__name__}")
+        raise SeacolourError(f"model must be a CorrectionParams, got {type(params).__name__}")
     if survey is not None and not isinstance(survey, dict):
-        raise ValueError(f"survey must be a dict, got {type(survey).__name__}")
+        raise SeacolourError(f"survey must be a dict, got {type(survey).__name__}")
     arrays: dict[str, np.ndarray] = {
         "global_mean": params.global_mean,
         "global_std": params.global_std,
@@ -204,14 +205,15 @@ def load_model(path: str | os.PathLike, expect_size: tuple[int, int] | None = No
         try:
             exp_h, exp_w = (int(v) for v in expect_size)
         except (TypeError, ValueError):
-            raise ValueError(f"expect_size must be (height, width), got {expect_size!r}") from None
+            raise SeacolourError(f"expect_size must be (height, width), got "
+                                 f"{expect_size!r}") from None
         limit = max(limit, float(exp_h * exp_w))
     if path.is_dir():
         inside = path / MODEL_NAME
         hint = f"; did you mean {inside}?" if inside.is_file() else ""
-        raise ValueError(f"{path}: is a folder, not a model file{hint}")
+        raise SeacolourError(f"{path}: is a folder, not a model file{hint}")
     if not path.is_file():
-        raise ValueError(f"{path}: no such model file")
+        raise SeacolourError(f"{path}: no such model file")
     try:
         # Our own handle, read through zipfile entry by entry (not np.load, which reads an
         # entry whole, whatever it declares).
@@ -219,20 +221,20 @@ def load_model(path: str | os.PathLike, expect_size: tuple[int, int] | None = No
             # An .npz is a zip archive: check its signature, so that a text file or an image
             # passed by mistake is called what it is.
             if fh.read(4) not in (b"PK\x03\x04", b"PK\x05\x06"):
-                raise ValueError("not an .npz archive")
+                raise SeacolourError("not an .npz archive")
             _check_directory(fh)
             fh.seek(0)
             with zipfile.ZipFile(fh) as archive:
                 header, arrays = _read_archive(archive, limit)
     except _NotOurs as exc:
-        raise ValueError(f"{path}: not a seacolour model file (format {exc.args[0]!r}, "
-                         f"expected {FORMAT!r})") from None
+        raise SeacolourError(f"{path}: not a seacolour model file (format {exc.args[0]!r}, "
+                             f"expected {FORMAT!r})") from None
     except _BadVersion as exc:
-        raise ValueError(f"{path}: unsupported model file version {exc.args[0]!r} "
-                         f"(this seacolour {seacolour.__version__} reads version {VERSION})"
-                         ) from None
+        raise SeacolourError(f"{path}: unsupported model file version {exc.args[0]!r} "
+                             f"(this seacolour {seacolour.__version__} reads version {VERSION})"
+                             ) from None
     except (ModelFieldError, _TooLarge) as exc:
-        raise ValueError(f"{path}: {exc}") from None
+        raise SeacolourError(f"{path}: {exc}") from None
     except Exception as exc:  # noqa: BLE001 - anything a damaged archive raises
         raise _corrupt(path, exc) from None
 
@@ -241,8 +243,8 @@ def load_model(path: str | os.PathLike, expect_size: tuple[int, int] | None = No
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise _corrupt(path, exc) from None
     if expect_size is not None and (exp_h, exp_w) != (params.height, params.width):
-        raise ValueError(f"{path}: the model is for {params.width}x{params.height} images "
-                         f"(width x height) but these images are {exp_w}x{exp_h}")
+        raise SeacolourError(f"{path}: the model is for {params.width}x{params.height} images "
+                             f"(width x height) but these images are {exp_w}x{exp_h}")
     return params
 
 
@@ -292,16 +294,16 @@ def _read_header(archive: zipfile.ZipFile, limit: float) -> dict:
     try:
         info = archive.getinfo("header.npy")
     except KeyError:
-        raise ValueError("no header entry") from None
+        raise SeacolourError("no header entry") from None
     if info.file_size > MAX_HEADER_BYTES:
         raise _TooLarge(f"header entry inflates to {info.file_size} bytes, more than "
                         f"{MAX_HEADER_BYTES}")
     stored = _read_entry(archive, info, "header", kinds="U")
     if stored.shape != ():
-        raise ValueError("header entry is not a string")
+        raise SeacolourError("header entry is not a string")
     header = json.loads(str(stored[()]))
     if not isinstance(header, dict):
-        raise ValueError("header is not a JSON object")
+        raise SeacolourError("header is not a JSON object")
     fmt = header.get("format")
     if fmt != FORMAT:
         raise _NotOurs(fmt)
@@ -320,7 +322,7 @@ def _read_archive(archive: zipfile.ZipFile, limit: float
         try:
             info = archive.getinfo(f"{name}.npy")
         except KeyError:
-            raise ValueError(f"no array entry {name!r}") from None
+            raise SeacolourError(f"no array entry {name!r}") from None
         dtype = np.dtype(spec["dtype"])
         nbytes = math.prod(spec["shape"]) * dtype.itemsize
         # zipfile stops inflating at the declared size (and then fails its CRC check), so
@@ -342,13 +344,13 @@ def _read_entry(archive: zipfile.ZipFile, info: zipfile.ZipInfo, name: str, *,
         shape, dtype = npy_layout(entry)
         nbytes = math.prod(shape) * dtype.itemsize
         if dtype.kind not in kinds:
-            raise ValueError(f"array {name} has dtype {dtype}")
+            raise SeacolourError(f"array {name} has dtype {dtype}")
         if expect is not None and (shape, dtype) != expect:
-            raise ValueError(f"array {name} is {dtype} {shape}, header says "
-                             f"{expect[1]} {expect[0]}")
+            raise SeacolourError(f"array {name} is {dtype} {shape}, header says "
+                                 f"{expect[1]} {expect[0]}")
         if nbytes > info.file_size:
-            raise ValueError(f"array {name} declares {nbytes} bytes in a {info.file_size}-byte "
-                             "entry")
+            raise SeacolourError(f"array {name} declares {nbytes} bytes in a {info.file_size}-byte "
+                                 "entry")
         entry.seek(0)
         return np.lib.format.read_array(entry, allow_pickle=False)
 
@@ -509,21 +511,21 @@ def _validate_arrays(header: dict, height: int, width: int) -> None:
 def _params_from(header: dict, arrays: dict[str, np.ndarray]) -> CorrectionParams:
     mode = header["mode"]
     if mode not in MODES:
-        raise ValueError(f"unknown mode {mode!r}")
+        raise SeacolourError(f"unknown mode {mode!r}")
     size = header["image_size"]
     height, width = int(size["height"]), int(size["width"])
     target = header["target"]
     for name, spec in header["arrays"].items():
         a = arrays[name]
         if list(a.shape) != list(spec["shape"]) or str(a.dtype) != spec["dtype"]:
-            raise ValueError(f"array {name} is {a.dtype} {a.shape}, header says "
-                             f"{spec['dtype']} {tuple(spec['shape'])}")
+            raise SeacolourError(f"array {name} is {a.dtype} {a.shape}, header says "
+                                 f"{spec['dtype']} {tuple(spec['shape'])}")
     fit = None
     if header.get("fit") is not None:
         edges = header["bin_edges"]
         if not isinstance(edges, list) or not all(isinstance(e, (int, float)) and
                                                   math.isfinite(e) for e in edges):
-            raise ValueError("bin_edges must be a list of finite numbers")
+            raise SeacolourError("bin_edges must be a list of finite numbers")
         fit = AttenuationFit(
             height=height, width=width, grid=int(header["grid"]), edges=np.array(edges),
             samples=arrays["fit_samples"], options=dict(header["fit"]["options"]),

@@ -81,6 +81,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from seacolour.errors import SeacolourError
 from seacolour.fit import check_target
 from seacolour.rangemap import depth_edges, refill_ranges
 from seacolour.sfm.model import View
@@ -175,16 +176,16 @@ class Rig:
         pos = np.asarray(self.positions, dtype=np.float64)
         axes = np.asarray(self.axes, dtype=np.float64)
         if pos.ndim != 2 or pos.shape[1] != 3 or len(pos) < 1 or axes.shape != pos.shape:
-            raise ValueError(f"positions and axes must be (K, 3) arrays with K >= 1, got "
-                             f"{pos.shape} and {axes.shape}")
+            raise SeacolourError(f"positions and axes must be (K, 3) arrays with K >= 1, got "
+                                 f"{pos.shape} and {axes.shape}")
         if not (np.isfinite(pos).all() and np.isfinite(axes).all()):
-            raise ValueError("rig positions and axes must be finite")
+            raise SeacolourError("rig positions and axes must be finite")
         norm = np.linalg.norm(axes, axis=1, keepdims=True)
         if (norm <= 0).any():
-            raise ValueError("rig axes must be non-zero vectors")
+            raise SeacolourError("rig axes must be non-zero vectors")
         p = float(self.beam_exponent)
         if not (math.isfinite(p) and 0 <= p <= 50):
-            raise ValueError(f"beam_exponent must be in [0, 50], got {self.beam_exponent!r}")
+            raise SeacolourError(f"beam_exponent must be in [0, 50], got {self.beam_exponent!r}")
         object.__setattr__(self, "positions", pos)
         object.__setattr__(self, "axes", axes / norm)
         object.__setattr__(self, "beam_exponent", p)
@@ -224,9 +225,9 @@ def read_rig(path: str | os.PathLike) -> Rig:
     try:
         return Rig.from_dict(json.loads(path.read_text()))
     except FileNotFoundError:
-        raise ValueError(f"{path}: no such rig file") from None
+        raise SeacolourError(f"{path}: no such rig file") from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: not a rig file ({exc})") from None
+        raise SeacolourError(f"{path}: not a rig file ({exc})") from None
 
 
 @njit(cache=True, nogil=True)
@@ -559,21 +560,21 @@ class MultiviewFit:
                      "residual"):
             value = np.asarray(getattr(self, name), dtype=np.float64)
             if value.shape != (3,) or not np.isfinite(value).all():
-                raise ValueError(f"{name} must be 3 finite numbers, got {value!r}")
+                raise SeacolourError(f"{name} must be 3 finite numbers, got {value!r}")
             object.__setattr__(self, name, value)
         grid = np.asarray(self.illumination, dtype=np.float64)
         if grid.ndim != 3 or grid.shape[2] != 3 or min(grid.shape[:2]) < 2 \
                 or not np.isfinite(grid).all():
-            raise ValueError(f"illumination must be a finite (GY, GX, 3) array with GX, GY >= 2, "
-                             f"got shape {grid.shape}")
+            raise SeacolourError("illumination must be a finite (GY, GX, 3) array with GX, "
+                                 f"GY >= 2, got shape {grid.shape}")
         object.__setattr__(self, "illumination", grid)
         for name in ("height", "width"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+                raise SeacolourError(f"{name} must be a positive integer, got {value!r}")
         if self.lighting not in ("strobes", "sun", "both"):
-            raise ValueError(f"lighting must be 'strobes', 'sun' or 'both', got "
-                             f"{self.lighting!r}")
+            raise SeacolourError(f"lighting must be 'strobes', 'sun' or 'both', got "
+                                 f"{self.lighting!r}")
         k = len(self.rig.positions)
         v = len(self.views)
         object.__setattr__(self, "views", tuple(str(s) for s in self.views))
@@ -587,24 +588,24 @@ class MultiviewFit:
             bad_sign = (value <= 0).any() if positive else (
                 name != "view_up" and (value < 0).any())
             if value.shape != shape or not np.isfinite(value).all() or bad_sign:
-                raise ValueError(f"{name} must be a finite {'positive ' if positive else ''}"
-                                 f"array of shape {shape}, got {value!r}")
+                raise SeacolourError(f"{name} must be a finite {'positive ' if positive else ''}"
+                                     f"array of shape {shape}, got {value!r}")
             object.__setattr__(self, name, value)
         if (self.beam_knots is None) != (self.beam_profile is None):
-            raise ValueError("beam_knots and beam_profile go together (both or neither)")
+            raise SeacolourError("beam_knots and beam_profile go together (both or neither)")
         if self.beam_knots is not None:
             knots = np.asarray(self.beam_knots, dtype=np.float64)
             profile = np.asarray(self.beam_profile, dtype=np.float64)
             if knots.ndim != 1 or len(knots) < 2 or not (np.diff(knots) > 0).all() \
                     or knots[0] != 0 or knots[-1] >= 90 or profile.shape != (len(knots), 3) \
                     or not np.isfinite(profile).all():
-                raise ValueError(f"beam_knots must increase from 0 to below 90 degrees and "
-                                 f"beam_profile be finite (J, 3), got {knots!r}, "
-                                 f"{profile.shape}")
+                raise SeacolourError(f"beam_knots must increase from 0 to below 90 degrees and "
+                                     f"beam_profile be finite (J, 3), got {knots!r}, "
+                                     f"{profile.shape}")
             object.__setattr__(self, "beam_knots", knots)
             object.__setattr__(self, "beam_profile", profile)
         if not isinstance(self.notes, dict):
-            raise ValueError(f"notes must be a dict, got {type(self.notes).__name__}")
+            raise SeacolourError(f"notes must be a dict, got {type(self.notes).__name__}")
 
     @property
     def has_strobes(self) -> bool:
@@ -1131,7 +1132,7 @@ def fit_multiview(obs: Observations, height: int, width: int, *, rig: Rig | None
     from threadpoolctl import threadpool_limits
 
     if lighting not in LIGHTINGS:
-        raise ValueError(f"lighting must be one of {', '.join(LIGHTINGS)}, got {lighting!r}")
+        raise SeacolourError(f"lighting must be one of {', '.join(LIGHTINGS)}, got {lighting!r}")
     # Many small dense solves: one BLAS thread is far faster than a pool fighting over the
     # cores with the rest of the pipeline (10x here).
     with threadpool_limits(limits=1, user_api="blas"):
@@ -1144,13 +1145,13 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
                offset_bounds, tilt_bounds, iterations, lighting, stems, fit_beam,
                fit_gains) -> MultiviewFit:
     if not isinstance(obs, Observations):
-        raise ValueError(f"obs must be Observations, got {type(obs).__name__}")
+        raise SeacolourError(f"obs must be Observations, got {type(obs).__name__}")
     gx, gy = (int(v) for v in grid)
     if gx < 2 or gy < 2:
-        raise ValueError(f"grid must have at least 2 nodes each way, got {grid!r}")
+        raise SeacolourError(f"grid must have at least 2 nodes each way, got {grid!r}")
     for name, value in (("smoothness", smoothness), ("kappa", kappa)):
         if not (math.isfinite(value) and value >= 0):
-            raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+            raise SeacolourError(f"{name} must be a finite number >= 0, got {value!r}")
     if len(obs):
         # Grazing views: the normal's error is multiplied there (and the pixel's footprint
         # smears over the surface).
@@ -1160,11 +1161,11 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
     obs = obs.take(seen >= 2)
     n_multi = len(np.unique(obs.point))
     if n_multi < 50:
-        raise ValueError(f"only {n_multi} surface points are seen in two or more images; "
-                         "multiview calibration needs overlapping images with range maps")
+        raise SeacolourError(f"only {n_multi} surface points are seen in two or more images; "
+                             "multiview calibration needs overlapping images with range maps")
     if stems is not None and len(obs) and int(obs.view.max()) >= len(stems):
-        raise ValueError(f"stems names {len(stems)} views but the observations number "
-                         f"{int(obs.view.max()) + 1}")
+        raise SeacolourError(f"stems names {len(stems)} views but the observations number "
+                             f"{int(obs.view.max()) + 1}")
     fit_rig = rig is None if fit_rig is None else bool(fit_rig)
     rig = rig if rig is not None else Rig.symmetric(0.3, 5.0)
     prob = _Problem(obs, height, width, (gx, gy), smoothness)
@@ -1454,7 +1455,7 @@ def reflectance_image(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
                                ("rays", rays, (h, w, 3))):
         if not isinstance(value, np.ndarray) or value.shape != shape:
             got = value.shape if isinstance(value, np.ndarray) else type(value).__name__
-            raise ValueError(f"{name} must have shape {shape}, got {got}")
+            raise SeacolourError(f"{name} must have shape {shape}, got {got}")
     out = np.empty((h, w, 3), np.float32)
     ranges = np.ascontiguousarray(ranges, dtype=np.float32)
     ranges = np.ascontiguousarray(refill_ranges(ranges, keep_unknown=True), dtype=np.float32)

@@ -47,6 +47,7 @@ from seacolour.correspondence import (
     structure_kept,
     track_inconsistency,
 )
+from seacolour.errors import SeacolourError
 from seacolour.exposure import STROBE_POWER, ExposureFit, exposure_from_values, fit_exposure
 from seacolour.fit import check_target, fit_attenuation
 from seacolour.guard import OutputPathError, check_output, check_output_folder, output_lock
@@ -61,6 +62,7 @@ from seacolour.stats import (
     SurveyStats,
     accumulate,
     accumulate_prior,
+    global_moments,
     merge,
     merge_priors,
     outlier_bounds,
@@ -107,7 +109,7 @@ PRIOR_IMAGES = 50
 
 def _check_int(name: str, value: object, low: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+        raise SeacolourError(f"{name} must be an integer >= {low}, got {value!r}")
     return int(value)
 
 
@@ -293,7 +295,7 @@ def survey_stats(items: Sequence[SurveyItem], *, bins: int = DEFAULT_BINS,
         The statistics and the messages of the skipped images.
     """
     if not items:
-        raise ValueError("items must hold at least one image")
+        raise SeacolourError("items must hold at least one image")
     bins = _check_int("bins", bins, 1)
     grid = _check_int("grid", grid, 1)
     scheduler = Scheduler.of(scheduler, workers)
@@ -335,7 +337,7 @@ def survey_stats(items: Sequence[SurveyItem], *, bins: int = DEFAULT_BINS,
 
 def _check_new_file(path: Path, overwrite: bool) -> None:
     if path.exists() and not overwrite:
-        raise ValueError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
+        raise SeacolourError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
 
 
 def fit_survey(survey: str | os.PathLike, *, mode: str = "auto",
@@ -439,14 +441,14 @@ def _check_fit_args(*, mode: str, lighting: str, exposure: str, sample: int | No
     """The fit's arguments checked before any survey file is read (``fit`` and ``run``);
     returns ``sample``."""
     if mode not in FIT_MODES:
-        raise ValueError(f"mode must be one of {', '.join(FIT_MODES)}, got {mode!r}")
+        raise SeacolourError(f"mode must be one of {', '.join(FIT_MODES)}, got {mode!r}")
     from seacolour.multiview import LIGHTINGS
 
     if lighting not in LIGHTINGS:
-        raise ValueError(f"lighting must be one of {', '.join(LIGHTINGS)}, got {lighting!r}")
+        raise SeacolourError(f"lighting must be one of {', '.join(LIGHTINGS)}, got {lighting!r}")
     if exposure not in EXPOSURE_SOURCES:
-        raise ValueError(f"exposure must be one of {', '.join(EXPOSURE_SOURCES)}, "
-                         f"got {exposure!r}")
+        raise SeacolourError(f"exposure must be one of {', '.join(EXPOSURE_SOURCES)}, "
+                             f"got {exposure!r}")
     _check_int("bins", bins, 1)
     _check_int("grid", grid, 1)
     # None: the survey's own, known after the statistics pass
@@ -480,6 +482,21 @@ def _fit(survey, *, mode, out, target_mean, target_std, bins, grid, sample, seed
             lighting=lighting)
 
 
+#: Survey-wide standard deviation (image units, per channel) at or below which every image
+#: read is one constant value (all black, all saturated): no statistic of Eq. 8-22 exists.
+NO_SPREAD_STD = 1e-6
+
+
+def _check_spread(stats: SurveyStats, found: Survey) -> None:
+    """Refuse a survey whose images are all one constant value, before a model is written."""
+    _, std = global_moments(stats)
+    if np.all(std <= NO_SPREAD_STD):
+        mean = " / ".join(f"{v:.3g}" for v in global_moments(stats)[0])
+        raise SurveyError(f"{found.images_dir}: every image is one constant value (mean R/G/B "
+                          f"{mean}, standard deviation 0): nothing to fit; all black or all "
+                          "saturated images?")
+
+
 def _fit_locked(found, path, *, mode, target_mean, target_std, bins, grid, sample, seed,
                 options, scheduler, workers, strict, progress, rig, robust, exposure,
                 reject_outliers, lighting) -> tuple[CorrectionParams, Path]:
@@ -506,6 +523,7 @@ def _fit_locked(found, path, *, mode, target_mean, target_std, bins, grid, sampl
                             progress=progress, reject_outliers=bool(reject_outliers))
     _warn_skipped(gathered.skipped, "fit")
     stats = gathered.stats
+    _check_spread(stats, found)
     if mode in RANGE_MODES and not stats.bin_count.any():
         raise SurveyError(f"{found.root / 'ranges'}: no known range (finite, > 0) in any "
                           f"range map; mode {mode!r} needs them (or use --mode pixel)")
@@ -938,8 +956,8 @@ def correct_survey(survey: str | os.PathLike, model: str | os.PathLike | Correct
     if isinstance(model, CorrectionParams):
         params = model
         if (params.height, params.width) != size:
-            raise ValueError(f"model is for {params.width}x{params.height} images but the "
-                             f"survey's are {size[1]}x{size[0]}")
+            raise SeacolourError(f"model is for {params.width}x{params.height} images but the "
+                                 f"survey's are {size[1]}x{size[0]}")
         digest = _params_digest(params)
     else:
         params = load_model(model, expect_size=size)
@@ -1030,10 +1048,10 @@ OUTPUT_ENCODINGS = ("auto", *ENCODINGS)
 
 def _check_format(fmt: str, encoding: str) -> None:
     if fmt not in OUTPUT_FORMATS:
-        raise ValueError(f"fmt must be one of {', '.join(OUTPUT_FORMATS)}, got {fmt!r}")
+        raise SeacolourError(f"fmt must be one of {', '.join(OUTPUT_FORMATS)}, got {fmt!r}")
     if encoding not in OUTPUT_ENCODINGS:
-        raise ValueError(f"output_encoding must be one of {', '.join(OUTPUT_ENCODINGS)}, "
-                         f"got {encoding!r}")
+        raise SeacolourError(f"output_encoding must be one of {', '.join(OUTPUT_ENCODINGS)}, "
+                             f"got {encoding!r}")
 
 
 def _output_format(found: Survey, fmt: str) -> str:
@@ -1315,13 +1333,13 @@ class _RunJournal:
             if not isinstance(previous, dict) or not isinstance(stages, dict):
                 raise TypeError
         except (OSError, ValueError, KeyError, TypeError):
-            raise ValueError(f"{out} exists and is not empty (and is not a run folder: no "
-                             f"readable {RUN_JOURNAL}); pass overwrite=True (--overwrite) "
-                             "to replace its outputs") from None
+            raise SeacolourError(f"{out} exists and is not empty (and is not a run folder: no "
+                                 f"readable {RUN_JOURNAL}); pass overwrite=True (--overwrite) "
+                                 "to replace its outputs") from None
         if previous != job:
-            raise ValueError(f"{out}: holds a run with other arguments "
-                             f"({_differences(previous, job)}); rerun with the same ones to "
-                             "continue it, or pass overwrite=True (--overwrite) to replace it")
+            raise SeacolourError(f"{out}: holds a run with other arguments "
+                                 f"({_differences(previous, job)}); rerun with the same ones to "
+                                 "continue it, or pass overwrite=True (--overwrite) to replace it")
         return cls(path, job, stages)
 
     def kept(self, name: str) -> bool:

@@ -16,7 +16,12 @@
 * :func:`make_plots` - all four with stable file names (:data:`PLOT_FILES`), by default in
   ``SURVEY/seacolour/plots/``.
 
-Every plot is a PNG written atomically (rendered into memory, then
+Each ``plot_X(..., out)`` has a ``draw_X(...)`` twin (:func:`draw_pixel_fits`,
+:func:`draw_parameter_maps`, :func:`draw_before_after`, :func:`draw_histograms`,
+:func:`draw_illumination`, :func:`draw_exposure`) that returns the
+:class:`matplotlib.figure.Figure` instead of writing it, for a notebook or a figure of one's
+own; the example-image plots also take images in memory. ``plot_X`` is ``draw_X`` and a save:
+the PNG is written atomically (rendered into memory, then
 :func:`seacolour.survey.io.write_bytes_atomic`) and an existing file is only replaced with
 ``overwrite=True``. Matplotlib is imported on first use (keeps ``seacolour --help`` fast) and
 only its object-oriented API with the Agg canvas is used: no pyplot global state, no
@@ -38,10 +43,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from seacolour.correct import CorrectionParams
+from seacolour.errors import SeacolourError
 from seacolour.exposure import ExposureFit
 from seacolour.fit import REASONS, STD_FLOOR
 from seacolour.model import load_model
 from seacolour.progress import Progress, track
+from seacolour.scheduler import default_workers
 from seacolour.survey import (
     ImageOptions,
     Survey,
@@ -59,9 +66,16 @@ if TYPE_CHECKING:
 
 __all__ = [
     "PLOT_FILES",
+    "ImageSet",
     "PixelSamples",
     "default_pixels",
     "default_stems",
+    "draw_before_after",
+    "draw_exposure",
+    "draw_histograms",
+    "draw_illumination",
+    "draw_parameter_maps",
+    "draw_pixel_fits",
     "fit_curves",
     "make_plots",
     "plot_before_after",
@@ -91,6 +105,10 @@ _N_STEMS = 3
 # Fallback-reason colours, by code of REASONS (fitted is left pale: the fallbacks stand out).
 _REASON_COLOURS = ("#f2f2f2", "tab:orange", "tab:purple", "tab:red", "black")
 
+#: An example image set of :func:`plot_before_after` / :func:`plot_histograms`: a folder of
+#: ``<stem>`` images, or the images themselves (``(H, W, 3)``, one per stem).
+ImageSet = str | os.PathLike | Sequence[np.ndarray]
+
 
 # --------------------------------------------------------------------------- helpers
 
@@ -105,9 +123,9 @@ def _as_model(model: str | os.PathLike | CorrectionParams) -> CorrectionParams:
 def _check_out(out: str | os.PathLike, overwrite: bool) -> Path:
     path = Path(out)
     if path.suffix.lower() != ".png":
-        raise ValueError(f"out must be a .png path, got {path}")
+        raise SeacolourError(f"out must be a .png path, got {path}")
     if path.exists() and not overwrite:
-        raise ValueError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
+        raise SeacolourError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
     return path
 
 
@@ -156,20 +174,20 @@ def default_pixels(width: int, height: int) -> list[tuple[int, int]]:
 def _check_pixels(pixels: object, width: int, height: int) -> np.ndarray:
     """``pixels`` as an ``(P, 2)`` int64 array of ``(u, v)``, or ValueError naming it."""
     if isinstance(pixels, (str, bytes)) or not isinstance(pixels, Sequence) or not pixels:
-        raise ValueError(f"pixels must be a non-empty list of (u, v) pairs, got {pixels!r}")
+        raise SeacolourError(f"pixels must be a non-empty list of (u, v) pairs, got {pixels!r}")
     if len(pixels) > _MAX_PIXELS:
-        raise ValueError(f"pixels holds {len(pixels)} locations; at most {_MAX_PIXELS}")
+        raise SeacolourError(f"pixels holds {len(pixels)} locations; at most {_MAX_PIXELS}")
     out = np.empty((len(pixels), 2), dtype=np.int64)
     for k, p in enumerate(pixels):
         if (isinstance(p, (str, bytes)) or not isinstance(p, (Sequence, np.ndarray))
                 or len(p) != 2 or not all(_is_int(x) for x in p)):
-            raise ValueError(f"pixels[{k}] must be a pair of integers (u, v) = (column, row), "
-                             f"got {p!r}")
+            raise SeacolourError(f"pixels[{k}] must be a pair of integers (u, v) = (column, row), "
+                                 f"got {p!r}")
         u, v = int(p[0]), int(p[1])
         if not (0 <= u < width and 0 <= v < height):
-            raise ValueError(f"pixels[{k}] = ({u}, {v}) is outside the {width}x{height} "
-                             f"image: u (column) must be in [0, {width}) and v (row) in "
-                             f"[0, {height})")
+            raise SeacolourError(f"pixels[{k}] = ({u}, {v}) is outside the {width}x{height} "
+                                 f"image: u (column) must be in [0, {width}) and v (row) in "
+                                 f"[0, {height})")
         out[k] = u, v
     return out
 
@@ -235,9 +253,6 @@ def sample_pixels(survey: str | os.PathLike | Survey, pixels: Sequence[tuple[int
         Naming ``pixels`` for a malformed or out-of-image location; for images of another
         size than ``expect_size`` or than the first image (:class:`SurveyError`).
     """
-    # Imported here: the pipeline may come to import this module (a plots stage).
-    from seacolour.scheduler import default_workers
-
     found = _as_survey(survey)
     items = found.items
     if expect_size is not None:
@@ -246,7 +261,7 @@ def sample_pixels(survey: str | os.PathLike | Survey, pixels: Sequence[tuple[int
         pix = _check_pixels(pixels, size[1], size[0])
     workers = default_workers() if workers is None else workers
     if not _is_int(workers) or workers < 1:
-        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+        raise SeacolourError(f"workers must be an integer >= 1, got {workers!r}")
 
     def pick(item: SurveyItem, loaded: tuple[np.ndarray, np.ndarray | None] | None = None
              ) -> tuple[np.ndarray, np.ndarray]:
@@ -289,8 +304,8 @@ def sample_pixels(survey: str | os.PathLike | Survey, pixels: Sequence[tuple[int
 def _check_uv(params: CorrectionParams, u: object, v: object) -> tuple[int, int]:
     for name, value, limit in (("u", u, params.width), ("v", v, params.height)):
         if not _is_int(value) or not 0 <= int(value) < limit:
-            raise ValueError(f"{name} must be an integer in [0, {limit}) for the model's "
-                             f"{params.width}x{params.height} images, got {value!r}")
+            raise SeacolourError(f"{name} must be an integer in [0, {limit}) for the model's "
+                                 f"{params.width}x{params.height} images, got {value!r}")
     return int(u), int(v)
 
 
@@ -330,7 +345,7 @@ def fit_curves(params: CorrectionParams, u: int, v: int, d: object
         ``(K, 3)`` float64 (``(3,)`` for a scalar ``d``).
     """
     if not isinstance(params, CorrectionParams):
-        raise ValueError(f"params must be a CorrectionParams, got {type(params).__name__}")
+        raise SeacolourError(f"params must be a CorrectionParams, got {type(params).__name__}")
     u, v = _check_uv(params, u, v)
     d = np.asarray(d, dtype=np.float64)
     scalar = d.ndim == 0
@@ -466,18 +481,58 @@ def plot_pixel_fits(survey: str | os.PathLike | Survey,
         The written file.
     """
     path = _check_out(out, overwrite)
+    fig = draw_pixel_fits(survey, _as_model(model), pixels=pixels, options=options,
+                          workers=workers, progress=progress)
+    return _save(fig, path)
+
+
+def draw_pixel_fits(samples: PixelSamples | str | os.PathLike | Survey,
+                    model: str | os.PathLike | CorrectionParams, *,
+                    pixels: Sequence[tuple[int, int]] | None = None,
+                    options: ImageOptions | None = None, workers: int | None = None,
+                    progress: Progress | None = None) -> Figure:
+    """The figure of :func:`plot_pixel_fits`, returned instead of written.
+
+    Parameters
+    ----------
+    samples : PixelSamples, path-like or Survey
+        Values already picked by :func:`sample_pixels`, or the survey to pick them from
+        (one streaming pass over its images, as :func:`plot_pixel_fits` does).
+    model : path-like or CorrectionParams
+        A model file or the parameters.
+    pixels : sequence of (int, int), optional
+        With a survey: the ``(u, v)`` locations (default :func:`default_pixels`). Not with
+        ``samples``, which hold their own.
+    options, workers, progress
+        With a survey: as for :func:`sample_pixels`.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One row of three axes (R, G, B) per pixel.
+
+    Raises
+    ------
+    ValueError
+        For ``pixels`` given with ``samples``, and as :func:`plot_pixel_fits`.
+    """
     params = _as_model(model)
-    pixels = default_pixels(params.width, params.height) if pixels is None else pixels
-    samples = sample_pixels(survey, pixels, options=options,
-                            expect_size=(params.height, params.width), workers=workers,
-                            progress=progress)
-    return _render_pixel_fits(samples, params, path)
+    if isinstance(samples, PixelSamples):
+        if pixels is not None:
+            raise SeacolourError("pixels: the samples hold their own pixel locations; pass "
+                                 "either PixelSamples or a survey and pixels")
+    else:
+        pixels = default_pixels(params.width, params.height) if pixels is None else pixels
+        samples = sample_pixels(samples, pixels, options=options,
+                                expect_size=(params.height, params.width), workers=workers,
+                                progress=progress)
+    return _pixel_fits_figure(samples, params)
 
 
-def _render_pixel_fits(samples: PixelSamples, params: CorrectionParams, path: Path) -> Path:
+def _pixel_fits_figure(samples: PixelSamples, params: CorrectionParams) -> Figure:
     fig = _figure(13.0, 1.0 + 3.2 * len(samples.pixels))
     _draw_pixel_fits(fig, samples, params)
-    return _save(fig, path)
+    return fig
 
 
 # --------------------------------------------------------------------------- parameter maps
@@ -641,7 +696,28 @@ def plot_parameter_maps(model: str | os.PathLike | CorrectionParams, out: str | 
         The written file.
     """
     path = _check_out(out, overwrite)
-    return _render_parameter_maps(_as_model(model), path)
+    return _save(draw_parameter_maps(model), path)
+
+
+def draw_parameter_maps(model: str | os.PathLike | CorrectionParams) -> Figure:
+    """The figure of :func:`plot_parameter_maps`, returned instead of written.
+
+    Parameters
+    ----------
+    model : path-like or CorrectionParams
+        A model file or the parameters.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        With an attenuation fit: 7 rows of 3 map axes and 7 colour-bar axes (28); without
+        one: 2 rows and 2 colour bars (8).
+    """
+    params = _as_model(model)
+    rows = 7 if params.fit is not None else 2
+    fig = _figure(*_map_figure_size(rows, params.height / params.width), layout=None)
+    _draw_parameter_maps(fig, params)
+    return fig
 
 
 # Geometry of the parameter-map figure, inches. Laid out by hand: the layout engine
@@ -689,13 +765,6 @@ def _map_axes(fig: Figure, rows: int, aspect: float) -> tuple[np.ndarray, list[A
     return axes, caxes
 
 
-def _render_parameter_maps(params: CorrectionParams, path: Path) -> Path:
-    rows = 7 if params.fit is not None else 2
-    fig = _figure(*_map_figure_size(rows, params.height / params.width), layout=None)
-    _draw_parameter_maps(fig, params)
-    return _save(fig, path)
-
-
 def plot_illumination(model: str | os.PathLike | CorrectionParams, out: str | os.PathLike,
                       *, overwrite: bool = False) -> Path:
     """The multiview calibration: its illumination map per channel, and in the title the
@@ -715,13 +784,25 @@ def plot_illumination(model: str | os.PathLike | CorrectionParams, out: str | os
     pathlib.Path
     """
     path = _check_out(out, overwrite)
+    return _save(draw_illumination(model), path)
+
+
+def draw_illumination(model: str | os.PathLike | CorrectionParams) -> Figure:
+    """The figure of :func:`plot_illumination`, returned instead of written.
+
+    Parameters
+    ----------
+    model : path-like or CorrectionParams
+        A model with a multiview calibration (mode ``multiview``).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Three map axes (R, G, B), each with its colour bar (6 axes).
+    """
     params = _as_model(model)
     if params.multiview is None:
-        raise ValueError("model has no multiview calibration (fit with mode 'multiview')")
-    return _render_illumination(params, path)
-
-
-def _render_illumination(params: CorrectionParams, path: Path) -> Path:
+        raise SeacolourError("model has no multiview calibration (fit with mode 'multiview')")
     mv = params.multiview
     # The map every correction uses, thinned to at most ~320 px across for display.
     step = max(1, -(-params.width // 320))
@@ -742,7 +823,7 @@ def _render_illumination(params: CorrectionParams, path: Path) -> Path:
     fig.suptitle(f"Multiview illumination A(u, v) (relative); strobes "
                  f"{'fitted' if mv.rig_fitted else 'given'} at {strobes} (camera frame); "
                  f"backscatter {_rgb(mv.backscatter)}", fontsize=9)
-    return _save(fig, path)
+    return fig
 
 
 def draw_exposure(exposure: ExposureFit) -> Figure:
@@ -782,10 +863,6 @@ def draw_exposure(exposure: ExposureFit) -> Figure:
     return fig
 
 
-def _render_exposure(params: CorrectionParams, path: Path) -> Path:
-    return _save(draw_exposure(params.exposure), path)
-
-
 # --------------------------------------------------------------------------- example images
 
 def default_stems(survey: str | os.PathLike | Survey, n: int = _N_STEMS) -> list[str]:
@@ -795,26 +872,47 @@ def default_stems(survey: str | os.PathLike | Survey, n: int = _N_STEMS) -> list
     return [items[k].stem for k in dict.fromkeys(picks.tolist())]
 
 
-def _check_sets(image_sets: object) -> dict[str, Path]:
+def _check_sets(image_sets: object) -> dict[str, Path | list[np.ndarray]]:
+    """Set name -> folder, or -> its images (float32) where they are given as arrays."""
     if not isinstance(image_sets, Mapping) or not image_sets:
-        raise ValueError(f"image_sets must be a non-empty dict of name -> folder, got "
-                         f"{image_sets!r}")
-    sets = {}
+        raise SeacolourError(f"image_sets must be a non-empty dict of name -> folder, got "
+                             f"{image_sets!r}")
+    sets: dict[str, Path | list[np.ndarray]] = {}
     for name, folder in image_sets.items():
         if not isinstance(name, str) or not name:
-            raise ValueError(f"image_sets names must be non-empty strings, got {name!r}")
+            raise SeacolourError(f"image_sets names must be non-empty strings, got {name!r}")
+        if not isinstance(folder, (str, os.PathLike)):
+            sets[name] = _check_arrays(name, folder)
+            continue
         folder = Path(folder)
         if not folder.is_dir():
-            raise ValueError(f"image_sets[{name!r}]: {folder} is not a folder")
+            raise SeacolourError(f"image_sets[{name!r}]: {folder} is not a folder")
         sets[name] = folder
     return sets
 
 
+def _check_arrays(name: str, images: object) -> list[np.ndarray]:
+    """In-memory images of a set: ``(H, W, 3)`` each, as float32 (what read_image gives)."""
+    if isinstance(images, np.ndarray) and images.ndim == 4:
+        images = list(images)
+    if not isinstance(images, Sequence) or isinstance(images, (str, bytes)) or not images:
+        raise SeacolourError(f"image_sets[{name!r}] must be a folder or a non-empty list of "
+                             f"(H, W, 3) images, got {type(images).__name__}")
+    out = []
+    for k, image in enumerate(images):
+        array = np.asarray(image)
+        if array.ndim != 3 or array.shape[2] != 3 or not np.issubdtype(array.dtype, np.number):
+            raise SeacolourError(f"image_sets[{name!r}][{k}] must be an (H, W, 3) numeric "
+                                 f"image, got shape {array.shape} of {array.dtype}")
+        out.append(array.astype(np.float32, copy=False))
+    return out
+
+
 def _check_stems(stems: object) -> list[str]:
     if isinstance(stems, str) or not isinstance(stems, Sequence) or not stems:
-        raise ValueError(f"stems must be a non-empty list of image stems, got {stems!r}")
+        raise SeacolourError(f"stems must be a non-empty list of image stems, got {stems!r}")
     if not all(isinstance(s, str) and s for s in stems):
-        raise ValueError(f"stems must be non-empty strings, got {stems!r}")
+        raise SeacolourError(f"stems must be non-empty strings, got {stems!r}")
     return list(stems)
 
 
@@ -823,23 +921,27 @@ def _find_image(name: str, folder: Path, stem: str) -> Path:
     found += [p.with_suffix(p.suffix.upper()) for p in found]
     found = [p for p in dict.fromkeys(found) if p.is_file()]
     if not found:
-        raise ValueError(f"image_sets[{name!r}]: no image {stem!r} in {folder} "
-                         f"({', '.join(IMAGE_SUFFIXES)})")
+        raise SeacolourError(f"image_sets[{name!r}]: no image {stem!r} in {folder} "
+                             f"({', '.join(IMAGE_SUFFIXES)})")
     if len(found) > 1:
-        raise ValueError(f"image_sets[{name!r}]: several images of stem {stem!r} in {folder}: "
-                         f"{', '.join(p.name for p in found)}")
+        raise SeacolourError(f"image_sets[{name!r}]: several images of stem {stem!r} in {folder}: "
+                             f"{', '.join(p.name for p in found)}")
     return found[0]
 
 
-def _load_examples(image_sets: dict[str, Path], stems: list[str],
+def _load_examples(image_sets: dict[str, Path | list[np.ndarray]], stems: list[str],
                    options: ImageOptions | None) -> dict[str, list[np.ndarray]]:
     """Set name -> the example images in ``stems`` order (linear RGB float32)."""
+    for name, images in image_sets.items():
+        if isinstance(images, list) and len(images) != len(stems):
+            raise SeacolourError(f"image_sets[{name!r}] holds {len(images)} images for "
+                                 f"{len(stems)} stems; give one image per stem")
     # Locate every file first: a missing one is reported before any decoding.
     paths = {name: [_find_image(name, folder, stem) for stem in stems]
-             for name, folder in image_sets.items()}
+             for name, folder in image_sets.items() if isinstance(folder, Path)}
     # ``options`` describe the survey's own files; corrected outputs are plain 8/16-bit.
-    return {name: [read_image(p, options if name == RAW_SET else None) for p in files]
-            for name, files in paths.items()}
+    return {name: [read_image(p, options if name == RAW_SET else None) for p in paths[name]]
+            if isinstance(images, Path) else images for name, images in image_sets.items()}
 
 
 def _raw_factor(images: list[np.ndarray], raw_scale: object) -> float:
@@ -850,8 +952,8 @@ def _raw_factor(images: list[np.ndarray], raw_scale: object) -> float:
         return 1.0 / top if top > 0 else 1.0
     if isinstance(raw_scale, bool) or not isinstance(raw_scale, (int, float, np.number)) or \
             not (math.isfinite(float(raw_scale)) and float(raw_scale) > 0):
-        raise ValueError(f"raw_scale must be 'auto', None or a positive number, got "
-                         f"{raw_scale!r}")
+        raise SeacolourError(f"raw_scale must be 'auto', None or a positive number, got "
+                             f"{raw_scale!r}")
     return float(raw_scale)
 
 
@@ -861,8 +963,8 @@ def _check_raw_scale(raw_scale: object) -> None:
         _raw_factor([np.ones(1, np.float32)], raw_scale)
 
 
-def _render_before_after(examples: dict[str, list[np.ndarray]], stems: list[str],
-                         raw_scale: object, path: Path) -> Path:
+def _before_after_figure(examples: dict[str, list[np.ndarray]], stems: list[str],
+                         raw_scale: object) -> Figure:
     names = list(examples)
     height, width = examples[names[0]][0].shape[:2]
     aspect = height / width
@@ -886,19 +988,21 @@ def _render_before_after(examples: dict[str, list[np.ndarray]], stems: list[str]
             if col == 0:
                 ax.set_ylabel(stems[row], fontsize=9)
     fig.suptitle("Example images (linear intensities, clipped to [0, 1])", fontsize=10)
-    return _save(fig, path)
+    return fig
 
 
-def plot_before_after(image_sets: Mapping[str, str | os.PathLike], stems: Sequence[str],
+def plot_before_after(image_sets: Mapping[str, ImageSet], stems: Sequence[str],
                       out: str | os.PathLike, *, raw_scale: str | float | None = "auto",
                       options: ImageOptions | None = None, overwrite: bool = False) -> Path:
     """A grid of example images: one row per stem, one column per image set.
 
     Parameters
     ----------
-    image_sets : dict of str -> path-like
+    image_sets : dict of str -> path-like or list of numpy.ndarray
         Set name -> folder of ``<stem>.png|.tif|.jpg`` images, in column order (e.g. ``raw``
-        the survey's ``images/``, ``pixel``, ``attenuation``).
+        the survey's ``images/``, ``pixel``, ``attenuation``); or -> the images themselves,
+        ``(H, W, 3)`` linear RGB, one per stem in ``stems`` order (e.g. from
+        :func:`seacolour.correct.correct_image`).
     stems : sequence of str
         The example images (rows).
     out : path-like
@@ -920,13 +1024,32 @@ def plot_before_after(image_sets: Mapping[str, str | os.PathLike], stems: Sequen
         The written file.
     """
     path = _check_out(out, overwrite)
+    return _save(draw_before_after(image_sets, stems, raw_scale=raw_scale, options=options),
+                 path)
+
+
+def draw_before_after(image_sets: Mapping[str, ImageSet], stems: Sequence[str], *,
+                      raw_scale: str | float | None = "auto",
+                      options: ImageOptions | None = None) -> Figure:
+    """The figure of :func:`plot_before_after`, returned instead of written.
+
+    Parameters
+    ----------
+    image_sets, stems, raw_scale, options
+        As for :func:`plot_before_after`: a set may be a folder or the images in memory.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One axes per stem and set (rows: stems, columns: sets).
+    """
     sets, stems = _check_sets(image_sets), _check_stems(stems)
     _check_raw_scale(raw_scale)
-    return _render_before_after(_load_examples(sets, stems, options), stems, raw_scale, path)
+    return _before_after_figure(_load_examples(sets, stems, options), stems, raw_scale)
 
 
-def _render_histograms(examples: dict[str, list[np.ndarray]], stems: list[str], bins: int,
-                       path: Path) -> Path:
+def _histograms_figure(examples: dict[str, list[np.ndarray]], stems: list[str],
+                       bins: int) -> Figure:
     names = list(examples)
     fig = _figure(0.6 + 4.2 * len(names), 3.6)
     axes = fig.subplots(1, len(names), squeeze=False)[0]
@@ -947,10 +1070,10 @@ def _render_histograms(examples: dict[str, list[np.ndarray]], stems: list[str], 
         ax.legend(fontsize=7)
     fig.suptitle(f"Intensity histograms of {len(stems)} example images "
                  f"({', '.join(stems)})", fontsize=10)
-    return _save(fig, path)
+    return fig
 
 
-def plot_histograms(image_sets: Mapping[str, str | os.PathLike], stems: Sequence[str],
+def plot_histograms(image_sets: Mapping[str, ImageSet], stems: Sequence[str],
                     out: str | os.PathLike, *, bins: int = 64,
                     options: ImageOptions | None = None, overwrite: bool = False) -> Path:
     """Per image set, the per-channel intensity histograms of the example images (Fig. 4).
@@ -960,8 +1083,9 @@ def plot_histograms(image_sets: Mapping[str, str | os.PathLike], stems: Sequence
 
     Parameters
     ----------
-    image_sets : dict of str -> path-like
-        Set name -> folder, as for :func:`plot_before_after` (one subplot each, in order).
+    image_sets : dict of str -> path-like or list of numpy.ndarray
+        Set name -> folder or images, as for :func:`plot_before_after` (one subplot each,
+        in order).
     stems : sequence of str
         The example images.
     out : path-like
@@ -979,14 +1103,31 @@ def plot_histograms(image_sets: Mapping[str, str | os.PathLike], stems: Sequence
         The written file.
     """
     path = _check_out(out, overwrite)
+    return _save(draw_histograms(image_sets, stems, bins=bins, options=options), path)
+
+
+def draw_histograms(image_sets: Mapping[str, ImageSet], stems: Sequence[str], *,
+                    bins: int = 64, options: ImageOptions | None = None) -> Figure:
+    """The figure of :func:`plot_histograms`, returned instead of written.
+
+    Parameters
+    ----------
+    image_sets, stems, bins, options
+        As for :func:`plot_histograms`: a set may be a folder or the images in memory.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One axes per set.
+    """
     sets, stems = _check_sets(image_sets), _check_stems(stems)
     bins = _check_bins(bins)
-    return _render_histograms(_load_examples(sets, stems, options), stems, bins, path)
+    return _histograms_figure(_load_examples(sets, stems, options), stems, bins)
 
 
 def _check_bins(bins: object) -> int:
     if not _is_int(bins) or bins < 1:
-        raise ValueError(f"bins must be an integer >= 1, got {bins!r}")
+        raise SeacolourError(f"bins must be an integer >= 1, got {bins!r}")
     return int(bins)
 
 
@@ -1062,17 +1203,19 @@ def make_plots(survey: str | os.PathLike | Survey,
     samples = sample_pixels(found, pixels, options=options,
                             expect_size=(params.height, params.width), workers=workers,
                             progress=None if progress is None else lambda d, _t: step(d))
-    written = {"pixel_fits": _render_pixel_fits(samples, params, targets["pixel_fits"])}
+    written = {"pixel_fits": _save(_pixel_fits_figure(samples, params),
+                                   targets["pixel_fits"])}
     done = len(found.items)
-    written["parameter_maps"] = _render_parameter_maps(params, targets["parameter_maps"])
+    written["parameter_maps"] = _save(draw_parameter_maps(params), targets["parameter_maps"])
     step(done + 1)
-    written["before_after"] = _render_before_after(examples, stems, raw_scale,
-                                                   targets["before_after"])
+    written["before_after"] = _save(_before_after_figure(examples, stems, raw_scale),
+                                    targets["before_after"])
     step(done + 2)
-    written["histograms"] = _render_histograms(examples, stems, 64, targets["histograms"])
+    written["histograms"] = _save(_histograms_figure(examples, stems, 64),
+                                  targets["histograms"])
     step(done + 3)
     if params.multiview is not None:
-        written["illumination"] = _render_illumination(params, targets["illumination"])
+        written["illumination"] = _save(draw_illumination(params), targets["illumination"])
     if "exposure" in targets:
-        written["exposure"] = _render_exposure(params, targets["exposure"])
+        written["exposure"] = _save(draw_exposure(params.exposure), targets["exposure"])
     return written

@@ -22,6 +22,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from seacolour.errors import SeacolourError
+
 __all__ = ["depth_edges", "inpaint_ranges", "known_ranges", "refill_ranges"]
 
 #: Relaxation sweeps after the push-pull fill (see inpaint_ranges).
@@ -31,10 +33,10 @@ _RELAX_SWEEPS = 8
 def _check_map(range_map: object, name: str = "range_map") -> np.ndarray:
     r = np.asarray(range_map)
     if r.ndim != 2 or r.shape[0] < 1 or r.shape[1] < 1:
-        raise ValueError(f"{name} must be a non-empty 2-D (height, width) array, "
-                         f"got shape {r.shape}")
+        raise SeacolourError(f"{name} must be a non-empty 2-D (height, width) array, "
+                             f"got shape {r.shape}")
     if not np.issubdtype(r.dtype, np.number) or np.iscomplexobj(r):
-        raise ValueError(f"{name} must be a real numeric array, got dtype {r.dtype}")
+        raise SeacolourError(f"{name} must be a real numeric array, got dtype {r.dtype}")
     return r
 
 
@@ -115,9 +117,9 @@ def depth_edges(range_map: np.ndarray, *, threshold: float = 0.05, width: int = 
     r = _check_map(range_map)
     if not (isinstance(threshold, (int, float, np.integer, np.floating))
             and np.isfinite(threshold) and threshold > 0):
-        raise ValueError(f"threshold must be a positive finite number, got {threshold!r}")
+        raise SeacolourError(f"threshold must be a positive finite number, got {threshold!r}")
     if (isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width < 0):
-        raise ValueError(f"width must be a non-negative integer, got {width!r}")
+        raise SeacolourError(f"width must be a non-negative integer, got {width!r}")
     known = known_ranges(r)
     # Unknown ranges become 0; the pairs with an unknown member are masked out below.
     r = np.where(known, r, 0).astype(np.float32, copy=False)
@@ -188,8 +190,8 @@ def inpaint_ranges(range_map: np.ndarray, *, unknown: np.ndarray | None = None) 
     if unknown is not None:
         unknown = np.asarray(unknown)
         if unknown.shape != r.shape or unknown.dtype != bool:
-            raise ValueError(f"unknown must be a bool mask of shape {r.shape}, got "
-                             f"{unknown.dtype} of shape {unknown.shape}")
+            raise SeacolourError(f"unknown must be a bool mask of shape {r.shape}, got "
+                                 f"{unknown.dtype} of shape {unknown.shape}")
         known = known & ~unknown
     if known.all() or not known.any():
         return out

@@ -62,6 +62,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.errors import SeacolourError
 from seacolour.journal import Journal, file_digest, fingerprint
 from seacolour.progress import Progress
 from seacolour.scheduler import Scheduler
@@ -634,7 +635,7 @@ class MeshRanges:
         import threading
 
         if engine not in ENGINES:
-            raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+            raise SeacolourError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
         self.engine = engine
         self.caster = RayCaster(vertices, faces)
         self.rasteriser = Rasteriser(vertices, faces) if engine == "raster" else None
@@ -767,9 +768,9 @@ def _check_positive(name: str, value: float) -> float:
     try:
         value = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a positive number, got {value!r}") from None
+        raise SeacolourError(f"{name} must be a positive number, got {value!r}") from None
     if not math.isfinite(value) or value <= 0:
-        raise ValueError(f"{name} must be a positive number, got {value!r}")
+        raise SeacolourError(f"{name} must be a positive number, got {value!r}")
     return value
 
 
@@ -796,11 +797,11 @@ def _check_scaled_extent(scale: float, factor: float, views: Sequence[View],
     if far == 0.0:
         return  # no geometry in view: nothing to scale
     if not math.isfinite(far) or far > hi:
-        raise ValueError(f"scale {scale:g} makes the ranges up to {far:.3g} m, beyond "
-                         f"{hi:g} m: pass the metres per model unit")
+        raise SeacolourError(f"scale {scale:g} makes the ranges up to {far:.3g} m, beyond "
+                             f"{hi:g} m: pass the metres per model unit")
     if far < lo:
-        raise ValueError(f"scale {scale:g} makes every range below {far:.3g} m, under "
-                         f"{lo:g} m: pass the metres per model unit")
+        raise SeacolourError(f"scale {scale:g} makes every range below {far:.3g} m, under "
+                             f"{lo:g} m: pass the metres per model unit")
 
 
 def _sfm_metric(sfm_dir: Path) -> bool:
@@ -818,8 +819,8 @@ def _frames_from_model(survey_root: Path, sfm: Path | None, metashape: Path | No
     """[(frame name, views, extra scale)], model path, units metric, notes."""
     if metashape is not None:
         if sfm is not None:
-            raise ValueError("give either sfm (a COLMAP model) or metashape (cameras.xml), "
-                             "not both")
+            raise SeacolourError("give either sfm (a COLMAP model) or metashape (cameras.xml), "
+                                 "not both")
         from seacolour.sfm.metashape import read_metashape
 
         chunk = read_metashape(metashape)
@@ -947,22 +948,22 @@ def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | N
 
     survey = discover_survey(survey_root)
     if method is not None and method not in RANGE_METHODS:
-        raise ValueError(f"method must be one of {', '.join(RANGE_METHODS)}, got {method!r}")
+        raise SeacolourError(f"method must be one of {', '.join(RANGE_METHODS)}, got {method!r}")
     if scale is not None:
         scale = _check_positive("scale", scale)
     scheduler = Scheduler.of(scheduler, workers)
     if engine not in ENGINES:
-        raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+        raise SeacolourError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if not 0 <= float(min_hit_fraction) <= 1:
-        raise ValueError(f"min_hit_fraction must be in [0, 1], got {min_hit_fraction!r}")
+        raise SeacolourError(f"min_hit_fraction must be in [0, 1], got {min_hit_fraction!r}")
     mesh_path = Path(mesh) if mesh is not None else (survey.mesh if method != "points"
                                                      else None)
     method = method or ("mesh" if mesh_path is not None else "points")
     if method == "mesh" and mesh_path is None:
         raise SurveyError(f"{survey.root}: method 'mesh' needs a mesh (mesh.ply or --mesh)")
     if method == "points" and metashape is not None:
-        raise ValueError("method 'points' needs a COLMAP model with points; a Metashape "
-                         "cameras.xml has none: pass its exported mesh (--mesh)")
+        raise SeacolourError("method 'points' needs a COLMAP model with points; a Metashape "
+                             "cameras.xml has none: pass its exported mesh (--mesh)")
 
     frames, model_path, metric, notes = _frames_from_model(
         survey.root, None if sfm is None else Path(sfm),

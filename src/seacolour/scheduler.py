@@ -46,6 +46,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from seacolour.errors import SeacolourError
 from seacolour.progress import Progress
 
 __all__ = ["SCHEDULERS", "Scheduler", "chunks", "default_workers", "job_chunks"]
@@ -70,7 +71,7 @@ def job_chunks(n: int, least: int = 8, most: int = 64) -> list[range]:
 def chunks(n: int, size: int) -> list[range]:
     """``range(n)`` cut into consecutive chunks of ``size`` (the last one shorter)."""
     if isinstance(size, bool) or not isinstance(size, int) or size < 1:
-        raise ValueError(f"size must be a positive integer, got {size!r}")
+        raise SeacolourError(f"size must be a positive integer, got {size!r}")
     return [range(start, min(start + size, n)) for start in range(0, n, size)]
 
 
@@ -104,12 +105,12 @@ class Scheduler:
             return spec
         spec = "local" if spec is None else spec
         if not isinstance(spec, str) or not (spec in SCHEDULERS or _is_address(spec)):
-            raise ValueError(f"scheduler must be one of {', '.join(SCHEDULERS)} or a "
-                             f"tcp://HOST:PORT address, got {spec!r}")
+            raise SeacolourError(f"scheduler must be one of {', '.join(SCHEDULERS)} or a "
+                                 f"tcp://HOST:PORT address, got {spec!r}")
         if workers is None:
             workers = default_workers()
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-            raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+            raise SeacolourError(f"workers must be an integer >= 1, got {workers!r}")
         return cls(spec, 1 if spec == "synchronous" else workers)
 
     @property
@@ -124,7 +125,7 @@ class Scheduler:
             try:
                 self._client = Client(self.spec, set_as_default=False, timeout="10s")
             except (OSError, TimeoutError) as exc:
-                raise ValueError(f"scheduler {self.spec}: cannot connect ({exc})") from None
+                raise SeacolourError(f"scheduler {self.spec}: cannot connect ({exc})") from None
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -164,10 +165,11 @@ class Scheduler:
         """
         jobs = list(jobs)
         if not jobs:
-            raise ValueError("jobs must not be empty")
+            raise SeacolourError("jobs must not be empty")
         if split_every is not None and (isinstance(split_every, bool)
                                         or not isinstance(split_every, int) or split_every < 2):
-            raise ValueError(f"split_every must be an integer >= 2 or None, got {split_every!r}")
+            raise SeacolourError(f"split_every must be an integer >= 2 or None, got "
+                                 f"{split_every!r}")
         return self._run(func, jobs, shared, (combine, split_every or len(jobs) + 1), weights,
                          progress)
 
@@ -175,8 +177,8 @@ class Scheduler:
     def _run(self, func, jobs, shared, combine, weights, progress):
         weights = [1] * len(jobs) if weights is None else [int(w) for w in weights]
         if len(weights) != len(jobs):
-            raise ValueError(f"weights must have one entry per job ({len(jobs)}), "
-                             f"got {len(weights)}")
+            raise SeacolourError(f"weights must have one entry per job ({len(jobs)}), "
+                                 f"got {len(weights)}")
         if not jobs:
             return []
         if self.spec == "synchronous":

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from seacolour.correspondence import STRUCTURE_FLOOR
+from seacolour.errors import SeacolourError
 
 __all__ = ["CandidateScore", "choose_mode"]
 
@@ -87,7 +88,7 @@ def choose_mode(raw: CandidateScore, candidates: dict[str, CandidateScore], *,
     'keeps too little image structure (0.40 < 0.85)'
     """
     if FALLBACK not in candidates:
-        raise ValueError(f"candidates must include {FALLBACK!r} (exposure only)")
+        raise SeacolourError(f"candidates must include {FALLBACK!r} (exposure only)")
     reasons: dict[str, str] = {}
     usable: dict[str, float] = {}
     for mode, score in candidates.items():

@@ -55,6 +55,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from seacolour.errors import SeacolourError
+
 __all__ = [
     "OUTLIER_K",
     "OutlierBounds",
@@ -169,7 +171,7 @@ class SurveyStats:
                      "n_rejected_binned"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-                raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+                raise SeacolourError(f"{name} must be a non-negative integer, got {value!r}")
             setattr(self, name, int(value))
         hc, wc = self.cell_shape
         nb = self.bins
@@ -190,17 +192,17 @@ class SurveyStats:
             if not isinstance(value, np.ndarray) or value.shape != shape or value.dtype != dtype:
                 got = (f"{value.dtype} array of shape {value.shape}"
                        if isinstance(value, np.ndarray) else type(value).__name__)
-                raise ValueError(f"{name} must be a {np.dtype(dtype)} array of shape {shape}, "
-                                 f"got {got}")
+                raise SeacolourError(f"{name} must be a {np.dtype(dtype)} array of shape {shape}, "
+                                     f"got {got}")
             if not value.flags.c_contiguous:
                 setattr(self, name, np.ascontiguousarray(value))
         if self.outliers is not None:
             if not isinstance(self.outliers, OutlierBounds):
-                raise ValueError(f"outliers must be an OutlierBounds or None, got "
-                                 f"{type(self.outliers).__name__}")
+                raise SeacolourError(f"outliers must be an OutlierBounds or None, got "
+                                     f"{type(self.outliers).__name__}")
             if (self.outliers.height, self.outliers.width) != (self.height, self.width) \
                     or not np.array_equal(self.outliers.edges, self.edges):
-                raise ValueError(
+                raise SeacolourError(
                     f"outliers must be bounds for {self.width}x{self.height} images with "
                     f"these range-bin edges, got bounds for {self.outliers.width}x"
                     f"{self.outliers.height} images with edges {self.outliers.edges}")
@@ -278,7 +280,7 @@ _ARRAYS = ("global_count", "global_sum", "global_sumsq", "pixel_count", "pixel_s
 
 def _check_positive_int(name: str, value: object) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        raise SeacolourError(f"{name} must be a positive integer, got {value!r}")
     return int(value)
 
 
@@ -286,15 +288,16 @@ def _check_edges(edges: object) -> np.ndarray:
     try:
         arr = np.array(edges, dtype=np.float64)
     except (TypeError, ValueError):
-        raise ValueError(f"edges must be an array of numbers, got {edges!r}") from None
+        raise SeacolourError(f"edges must be an array of numbers, got {edges!r}") from None
     if arr.ndim != 1 or arr.size < 2:
-        raise ValueError(f"edges must be a 1-D array of at least 2 values, got shape {arr.shape}")
+        raise SeacolourError(f"edges must be a 1-D array of at least 2 values, got shape "
+                             f"{arr.shape}")
     if not np.isfinite(arr).all():
-        raise ValueError(f"edges must be finite, got {arr}")
+        raise SeacolourError(f"edges must be finite, got {arr}")
     if not (np.diff(arr) > 0).all():
-        raise ValueError(f"edges must be strictly increasing, got {arr}")
+        raise SeacolourError(f"edges must be strictly increasing, got {arr}")
     if arr[0] < 0:
-        raise ValueError(f"edges must be >= 0 (ranges are distances), got {arr}")
+        raise SeacolourError(f"edges must be >= 0 (ranges are distances), got {arr}")
     return arr
 
 
@@ -328,19 +331,19 @@ def range_bin_edges(range_maps: Iterable[np.ndarray], bins: int = 32,
     bins = _check_positive_int("bins", bins)
     lo_pct, hi_pct = (float(p) for p in percentiles)
     if not 0.0 <= lo_pct < hi_pct <= 100.0:
-        raise ValueError(f"percentiles must satisfy 0 <= lo < hi <= 100, got {percentiles!r}")
+        raise SeacolourError(f"percentiles must satisfy 0 <= lo < hi <= 100, got {percentiles!r}")
     known = []
     for i, r in enumerate(range_maps):
         raw = np.asarray(r)
         if raw.dtype.kind not in "iuf":
-            raise ValueError(f"range_maps[{i}] must be numeric, got dtype {raw.dtype}")
+            raise SeacolourError(f"range_maps[{i}] must be numeric, got dtype {raw.dtype}")
         arr = raw.astype(np.float64).ravel()
         with np.errstate(invalid="ignore"):
             keep = np.isfinite(arr) & (arr > 0)
         known.append(arr[keep])
     values = np.concatenate(known) if known else np.empty(0)
     if values.size == 0:
-        raise ValueError("range_maps hold no known (finite, positive) range")
+        raise SeacolourError("range_maps hold no known (finite, positive) range")
     lo, hi = np.percentile(values, [lo_pct, hi_pct])
     if hi - lo < 1e-6 * hi:
         # A survey at one constant range: give the single value a little room, the fit
@@ -455,22 +458,22 @@ def _accumulate_kernel(image, ranges, use_range, grid, edges, uniform, g_count, 
 
 def _check_image(name: str, image: object, height: int, width: int) -> np.ndarray:
     if not isinstance(image, np.ndarray):
-        raise ValueError(f"{name} must be a numpy array, got {type(image).__name__}")
+        raise SeacolourError(f"{name} must be a numpy array, got {type(image).__name__}")
     if image.shape != (height, width, 3):
-        raise ValueError(f"{name} must have shape ({height}, {width}, 3), got {image.shape}")
+        raise SeacolourError(f"{name} must have shape ({height}, {width}, 3), got {image.shape}")
     if image.dtype not in (np.float32, np.float64):
-        raise ValueError(f"{name} must be float32 (or float64), got dtype {image.dtype}")
+        raise SeacolourError(f"{name} must be float32 (or float64), got dtype {image.dtype}")
     return np.ascontiguousarray(image)
 
 
 def check_ranges(name: str, ranges: object, height: int, width: int) -> np.ndarray:
     """Validate a ``(height, width)`` float range map; return it C-contiguous."""
     if not isinstance(ranges, np.ndarray):
-        raise ValueError(f"{name} must be a numpy array or None, got {type(ranges).__name__}")
+        raise SeacolourError(f"{name} must be a numpy array or None, got {type(ranges).__name__}")
     if ranges.shape != (height, width):
-        raise ValueError(f"{name} must have shape ({height}, {width}), got {ranges.shape}")
+        raise SeacolourError(f"{name} must have shape ({height}, {width}), got {ranges.shape}")
     if ranges.dtype not in (np.float32, np.float64):
-        raise ValueError(f"{name} must be float32 (or float64), got dtype {ranges.dtype}")
+        raise SeacolourError(f"{name} must be float32 (or float64), got dtype {ranges.dtype}")
     return np.ascontiguousarray(ranges)
 
 
@@ -512,7 +515,7 @@ def accumulate(stats: SurveyStats, image: np.ndarray, ranges: np.ndarray | None)
         If ``stats`` is not a SurveyStats or ``image``/``ranges`` do not match its size.
     """
     if not isinstance(stats, SurveyStats):
-        raise ValueError(f"stats must be a SurveyStats, got {type(stats).__name__}")
+        raise SeacolourError(f"stats must be a SurveyStats, got {type(stats).__name__}")
     image = _check_image("image", image, stats.height, stats.width)
     if ranges is None:
         use_range, ranges = False, _NO_RANGES
@@ -565,21 +568,21 @@ def merge(a: SurveyStats, b: SurveyStats, *, inplace: bool = False) -> SurveySta
     """
     for name, s in (("a", a), ("b", b)):
         if not isinstance(s, SurveyStats):
-            raise ValueError(f"{name} must be a SurveyStats, got {type(s).__name__}")
+            raise SeacolourError(f"{name} must be a SurveyStats, got {type(s).__name__}")
     if (a.height, a.width) != (b.height, b.width):
-        raise ValueError(f"cannot merge statistics of {a.width}x{a.height} images with "
-                         f"{b.width}x{b.height} images")
+        raise SeacolourError(f"cannot merge statistics of {a.width}x{a.height} images with "
+                             f"{b.width}x{b.height} images")
     if a.grid != b.grid:
-        raise ValueError(f"cannot merge statistics on grid {a.grid} with grid {b.grid}")
+        raise SeacolourError(f"cannot merge statistics on grid {a.grid} with grid {b.grid}")
     if not np.array_equal(a.edges, b.edges):
-        raise ValueError(f"cannot merge statistics with different range-bin edges: "
-                         f"{a.edges} vs {b.edges}")
+        raise SeacolourError(f"cannot merge statistics with different range-bin edges: "
+                             f"{a.edges} vs {b.edges}")
     token_a = None if a.outliers is None else a.outliers.token
     token_b = None if b.outliers is None else b.outliers.token
     if token_a != token_b:
         # Sums of samples accepted by different rules are not the sums of one rule.
-        raise ValueError(f"cannot merge statistics gathered with different outlier bounds "
-                         f"({token_a or 'none'} vs {token_b or 'none'})")
+        raise SeacolourError(f"cannot merge statistics gathered with different outlier bounds "
+                             f"({token_a or 'none'} vs {token_b or 'none'})")
     counters = ("n_images", "n_with_range", "n_out_of_range", "n_rejected", "n_rejected_binned")
     if inplace:
         for name in _ARRAYS:
@@ -616,10 +619,10 @@ def global_moments(stats: SurveyStats) -> tuple[np.ndarray, np.ndarray]:
         If some channel has no finite sample (nothing accumulated).
     """
     if not isinstance(stats, SurveyStats):
-        raise ValueError(f"stats must be a SurveyStats, got {type(stats).__name__}")
+        raise SeacolourError(f"stats must be a SurveyStats, got {type(stats).__name__}")
     if (stats.global_count == 0).any():
-        raise ValueError(f"stats hold no samples (global_count {stats.global_count.tolist()}); "
-                         "accumulate images first")
+        raise SeacolourError(f"stats hold no samples (global_count {stats.global_count.tolist()}); "
+                             "accumulate images first")
     return _mean_std(stats.global_count, stats.global_sum, stats.global_sumsq)
 
 
@@ -702,7 +705,7 @@ class OutlierPrior:
         self.edges = _check_edges(self.edges)
         if isinstance(self.n_images, bool) or not isinstance(self.n_images, (int, np.integer)) \
                 or self.n_images < 0:
-            raise ValueError(f"n_images must be a non-negative integer, got {self.n_images!r}")
+            raise SeacolourError(f"n_images must be a non-negative integer, got {self.n_images!r}")
         self.n_images = int(self.n_images)
         ry, rx = self.region_shape
         shapes = {"hist_all": (ry, rx, 3, _HIST_BINS),
@@ -713,7 +716,7 @@ class OutlierPrior:
                 setattr(self, name, np.zeros(shape, dtype=np.int64))
             elif not isinstance(value, np.ndarray) or value.shape != shape \
                     or value.dtype != np.int64:
-                raise ValueError(f"{name} must be an int64 array of shape {shape}")
+                raise SeacolourError(f"{name} must be an int64 array of shape {shape}")
             elif not value.flags.c_contiguous:
                 setattr(self, name, np.ascontiguousarray(value))
 
@@ -806,7 +809,7 @@ def accumulate_prior(prior: OutlierPrior, image: np.ndarray, ranges: np.ndarray 
         If ``prior`` is not an OutlierPrior or the arrays do not match its size.
     """
     if not isinstance(prior, OutlierPrior):
-        raise ValueError(f"prior must be an OutlierPrior, got {type(prior).__name__}")
+        raise SeacolourError(f"prior must be an OutlierPrior, got {type(prior).__name__}")
     image = _check_image("image", image, prior.height, prior.width)
     if ranges is None:
         use_range, ranges = False, _NO_RANGES
@@ -834,12 +837,12 @@ def merge_priors(a: OutlierPrior, b: OutlierPrior, *, inplace: bool = False) -> 
     """
     for name, p in (("a", a), ("b", b)):
         if not isinstance(p, OutlierPrior):
-            raise ValueError(f"{name} must be an OutlierPrior, got {type(p).__name__}")
+            raise SeacolourError(f"{name} must be an OutlierPrior, got {type(p).__name__}")
     if (a.height, a.width, a.region, a.stride) != (b.height, b.width, b.region, b.stride) \
             or not np.array_equal(a.edges, b.edges):
-        raise ValueError(f"cannot merge outlier priors of {a.width}x{a.height} images in "
-                         f"regions of {a.region} px with {b.width}x{b.height} images in "
-                         f"regions of {b.region} px, or with different range-bin edges")
+        raise SeacolourError(f"cannot merge outlier priors of {a.width}x{a.height} images in "
+                             f"regions of {a.region} px with {b.width}x{b.height} images in "
+                             f"regions of {b.region} px, or with different range-bin edges")
     if inplace:
         a.hist_all += b.hist_all
         a.hist_bin += b.hist_bin
@@ -901,8 +904,8 @@ class OutlierBounds:
         for name, shape in shapes.items():
             value = np.ascontiguousarray(getattr(self, name), dtype=np.float64)
             if value.shape != shape or np.isnan(value).any():
-                raise ValueError(f"{name} must be a float64 array of shape {shape} without "
-                                 f"NaN, got shape {value.shape}")
+                raise SeacolourError(f"{name} must be a float64 array of shape {shape} without "
+                                     f"NaN, got shape {value.shape}")
             setattr(self, name, value)
             digest.update(value.tobytes())
         self.token = digest.hexdigest()[:16]
@@ -1064,16 +1067,16 @@ def outlier_bounds(prior: OutlierPrior, k: float = OUTLIER_K, k_low: float | Non
         If ``prior`` is not an OutlierPrior or ``k`` is not a positive number.
     """
     if not isinstance(prior, OutlierPrior):
-        raise ValueError(f"prior must be an OutlierPrior, got {type(prior).__name__}")
+        raise SeacolourError(f"prior must be an OutlierPrior, got {type(prior).__name__}")
     if isinstance(k, bool) or not isinstance(k, (int, float, np.integer, np.floating)) \
             or not math.isfinite(k) or k <= 0:
-        raise ValueError(f"k must be a positive finite number, got {k!r}")
+        raise SeacolourError(f"k must be a positive finite number, got {k!r}")
     k = float(k)
     if k_low is not None:
         if isinstance(k_low, bool) or not isinstance(k_low, (int, float, np.integer,
                                                              np.floating)) \
                 or not math.isfinite(k_low) or k_low <= 0:
-            raise ValueError(f"k_low must be a positive finite number or None, got {k_low!r}")
+            raise SeacolourError(f"k_low must be a positive finite number or None, got {k_low!r}")
         k_low = float(k_low)
     p_lo, p_hi, p_ok = _bounds_of(prior.hist_all, k, k_low)
     p_lo = np.where(p_ok, p_lo, -np.inf)

@@ -70,6 +70,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.errors import SeacolourError
 from seacolour.evaluate import (
     RANGE_TOLERANCE,
     bilinear_corners,
@@ -181,8 +182,8 @@ def visible_samples(views: Sequence[View], image_loader: ImageLoader, culler: Vi
             image = np.asarray(image)
             expected = (view.camera.height, view.camera.width, 3)
             if image.shape != expected:
-                raise ValueError(f"image of {view.name} must have shape {expected}, "
-                                 f"got {image.shape}")
+                raise SeacolourError(f"image of {view.name} must have shape {expected}, "
+                                     f"got {image.shape}")
             index, uv = culler.visible(view, ranges)
             yield view, image, ranges, index, uv
         if progress is not None:
@@ -209,9 +210,9 @@ class ViewCuller:
     def __init__(self, points: np.ndarray, tolerance: float = RANGE_TOLERANCE) -> None:
         points = np.asarray(points, dtype=np.float64)
         if points.ndim != 2 or points.shape[1] != 3 or not np.isfinite(points).all():
-            raise ValueError(f"points must be a finite (N, 3) array, got shape {points.shape}")
+            raise SeacolourError(f"points must be a finite (N, 3) array, got shape {points.shape}")
         if not tolerance > 0:
-            raise ValueError(f"tolerance must be positive, got {tolerance!r}")
+            raise SeacolourError(f"tolerance must be positive, got {tolerance!r}")
         self.tolerance = float(tolerance)
         self.n_points = len(points)
         if not len(points):
@@ -319,7 +320,7 @@ class ViewCuller:
         ranges = np.asarray(ranges)
         shape = (view.camera.height, view.camera.width)
         if ranges.shape != shape:
-            raise ValueError(f"ranges must have the camera's shape {shape}, got {ranges.shape}")
+            raise SeacolourError(f"ranges must have the camera's shape {shape}, got {ranges.shape}")
         cand = self.candidates(view, ranges)
         if not len(cand):
             return np.zeros(0, np.int64), np.zeros((0, 2))
@@ -464,7 +465,7 @@ def _clean_footprint(ranges: np.ndarray, uv: np.ndarray, distance: np.ndarray,
 def _check_max_views(max_views: int) -> int:
     if isinstance(max_views, bool) or not isinstance(max_views, (int, np.integer)) \
             or not 1 <= max_views <= 255:
-        raise ValueError(f"max_views must be an integer from 1 to 255, got {max_views!r}")
+        raise SeacolourError(f"max_views must be an integer from 1 to 255, got {max_views!r}")
     return int(max_views)
 
 
@@ -508,8 +509,8 @@ def point_colours(points: np.ndarray, normals: np.ndarray | None, views: Sequenc
     if normals is not None:
         normals = np.asarray(normals, dtype=np.float32)
         if normals.shape != points.shape:
-            raise ValueError(f"normals must have the shape of points {points.shape}, "
-                             f"got {normals.shape}")
+            raise SeacolourError(f"normals must have the shape of points {points.shape}, "
+                                 f"got {normals.shape}")
         length = np.linalg.norm(normals, axis=1, keepdims=True)
         with np.errstate(invalid="ignore", divide="ignore"):
             normals = np.where(length > 0, normals / length, 0.0).astype(np.float32)
@@ -721,10 +722,10 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, *, texels_per_unit: flo
 
     vertices, faces = check_mesh(vertices, faces)
     if not texels_per_unit > 0 or not math.isfinite(texels_per_unit):
-        raise ValueError(f"texels_per_unit must be positive, got {texels_per_unit!r}")
+        raise SeacolourError(f"texels_per_unit must be positive, got {texels_per_unit!r}")
     area = _surface_area(vertices, faces)
     if not area > 0:
-        raise ValueError("faces: the mesh has zero surface area")
+        raise SeacolourError("faces: the mesh has zero surface area")
     centroid = vertices[faces].mean(axis=1)
     # Blocks on a grid over the two largest extents (survey meshes are 2.5D).
     extent = centroid.max(axis=0) - centroid.min(axis=0)
@@ -759,11 +760,11 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, *, texels_per_unit: flo
     try:
         atlas.generate(chart_options, pack_options)
     except Exception as exc:
-        raise ValueError(f"xatlas could not unwrap the mesh ({exc})") from None
+        raise SeacolourError(f"xatlas could not unwrap the mesh ({exc})") from None
     width, height = int(atlas.width), int(atlas.height)
     if atlas.atlas_count != 1 or width < 1 or height < 1:
-        raise ValueError(f"xatlas produced {atlas.atlas_count} atlases of {width}x{height}; "
-                         "expected one")
+        raise SeacolourError(f"xatlas produced {atlas.atlas_count} atlases of {width}x{height}; "
+                             "expected one")
     out_faces = np.empty_like(faces)
     sources, uvs = [], []
     offset = 0
@@ -808,7 +809,7 @@ def _encode_png(rgb8: np.ndarray) -> bytes:
 
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb8[..., ::-1]))
     if not ok:  # pragma: no cover - OpenCV always encodes uint8 RGB
-        raise ValueError("could not encode the texture as PNG")
+        raise SeacolourError("could not encode the texture as PNG")
     return buf.tobytes()
 
 
@@ -905,8 +906,8 @@ class TextureResult:
 def _output_files(out: Path) -> list[Path]:
     suffix = out.suffix.lower()
     if suffix not in SUFFIXES:
-        raise ValueError(f"{out}: unsupported model format {out.suffix!r} "
-                         f"(supported: {', '.join(SUFFIXES)})")
+        raise SeacolourError(f"{out}: unsupported model format {out.suffix!r} "
+                             f"(supported: {', '.join(SUFFIXES)})")
     if suffix == ".obj":
         return [out, out.with_suffix(".mtl"), out.with_name(f"{out.stem}_texture.png")]
     return [out]
@@ -918,7 +919,7 @@ def check_new_files(paths: Sequence[Path], overwrite: bool) -> None:
         return
     for path in paths:
         if path.exists():
-            raise ValueError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
+            raise SeacolourError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
 
 
 @dataclass(eq=False)
@@ -1120,8 +1121,8 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
     if texture_size is not None and (isinstance(texture_size, bool)
                                      or not isinstance(texture_size, (int, np.integer))
                                      or not 16 <= texture_size <= 16384):
-        raise ValueError(f"texture_size must be an integer from 16 to 16384, "
-                         f"got {texture_size!r}")
+        raise SeacolourError(f"texture_size must be an integer from 16 to 16384, "
+                             f"got {texture_size!r}")
     check_new_files(files, overwrite)
     scheduler = Scheduler.of(scheduler, workers)
     image_set = SurveyImages.open(survey, images_dir, options, strict)

@@ -161,6 +161,7 @@ def textured(tmp_path_factory):
                            size=(340, 256), seed=0)
 
 
+@pytest.mark.slow
 def test_sfm_end_to_end_with_navigation_scale(textured, tmp_path):
     truth_views = read_model(textured.survey / "sfm")
     root = tmp_path / "survey"
@@ -278,6 +279,7 @@ def _centre_rms(result, truth) -> float:
     return float(np.sqrt(np.mean(np.sum((dst - (s * src @ r.T + t)) ** 2, axis=1))))
 
 
+@pytest.mark.slow
 def test_sequential_matching_loses_shuffled_images_and_the_retry_finds_them(shuffled, tmp_path,
                                                                            monkeypatch):
     import json
@@ -314,6 +316,7 @@ def test_sequential_matching_loses_shuffled_images_and_the_retry_finds_them(shuf
     assert meta["geometry"]["method"] == "points" and meta["geometry"]["view_angle_deg"] == 55
 
 
+@pytest.mark.slow
 def test_auto_matcher_registers_shuffled_images_from_the_cli(shuffled, tmp_path):
     import json
 

@@ -34,6 +34,7 @@ from urllib.parse import quote
 import numpy as np
 
 import seacolour
+from seacolour.errors import SeacolourError
 from seacolour.guard import check_output, check_output_folder
 from seacolour.report.mesh import MAX_TRIANGLES, ViewMesh, load_view_mesh, mesh_script
 from seacolour.survey.contract import files_by_stem
@@ -119,15 +120,15 @@ def _fmt(value: object, digits: int = 3) -> str:
 
 def _read_metrics(path: Path) -> dict[str, dict]:
     if not path.is_file():
-        raise ValueError(f"{path}: no metrics file; the report needs the metrics of "
-                         "`seacolour run` (which needs the survey's sfm/ model)")
+        raise SeacolourError(f"{path}: no metrics file; the report needs the metrics of "
+                             "`seacolour run` (which needs the survey's sfm/ model)")
     try:
         metrics = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise ValueError(f"{path}: unreadable metrics file ({exc})") from None
+        raise SeacolourError(f"{path}: unreadable metrics file ({exc})") from None
     if not isinstance(metrics, dict) or not metrics or not all(
             isinstance(k, str) and isinstance(v, dict) for k, v in metrics.items()):
-        raise ValueError(f"{path}: expected an object of image set name -> metrics")
+        raise SeacolourError(f"{path}: expected an object of image set name -> metrics")
     return metrics
 
 
@@ -732,18 +733,18 @@ def write_report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None =
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise ValueError(f"{run_dir}: run folder does not exist")
+        raise SeacolourError(f"{run_dir}: run folder does not exist")
     out = check_output_folder(Path(out_dir) if out_dir is not None else run_dir / REPORT_DIR)
     index = out / "index.html"
     # Early, before any work: the files every report writes (the others are checked once
     # the page knows them, still before anything is written).
     _check_new([index, *(out / "assets" / name for name in STATIC_FILES)], overwrite)
     if max_triangles < 1:
-        raise ValueError(f"max_triangles must be at least 1, got {max_triangles!r}")
+        raise SeacolourError(f"max_triangles must be at least 1, got {max_triangles!r}")
     metrics_path, model_path = run_dir / "metrics.json", run_dir / "model.npz"
     metrics = _read_metrics(metrics_path)
     if not model_path.is_file():
-        raise ValueError(f"{model_path}: no model file; is {run_dir} a `seacolour run` folder?")
+        raise SeacolourError(f"{model_path}: no model file; is {run_dir} a `seacolour run` folder?")
     summary = model_summary(load_model(model_path))
     survey_root, why = _survey_root(survey, summary.get("survey") or {})
     # Not into the run's own inputs (images, model, plots, ...) nor the survey's.
@@ -791,7 +792,7 @@ def _check_new(paths: Iterable[Path], overwrite: bool) -> None:
         return
     for path in paths:
         if path.exists():
-            raise ValueError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
+            raise SeacolourError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
 
 
 def _write(path: Path, data: bytes) -> Path:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.errors import SeacolourError
 from seacolour.sfm.mesh import validate_mesh
 from seacolour.survey.io import SurveyError
 
@@ -177,7 +178,7 @@ def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray
         ``(V', 3)`` uint8.
     """
     if max_triangles < 1:
-        raise ValueError(f"max_triangles must be at least 1, got {max_triangles!r}")
+        raise SeacolourError(f"max_triangles must be at least 1, got {max_triangles!r}")
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     c = np.asarray(colors, dtype=np.uint8)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.errors import SeacolourError
 from seacolour.survey.io import SurveyError, write_bytes_atomic
 
 
@@ -23,12 +24,12 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces)
     if vertices.ndim != 2 or vertices.shape[1] != 3 or not np.isfinite(vertices).all():
-        raise ValueError(f"vertices must be a finite (V, 3) array, got shape {vertices.shape}")
+        raise SeacolourError(f"vertices must be a finite (V, 3) array, got shape {vertices.shape}")
     if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0 or faces.dtype.kind not in "iu":
-        raise ValueError(f"faces must be a non-empty (F, 3) integer array, got shape "
-                         f"{faces.shape} and dtype {faces.dtype}")
+        raise SeacolourError(f"faces must be a non-empty (F, 3) integer array, got shape "
+                             f"{faces.shape} and dtype {faces.dtype}")
     if faces.min() < 0 or faces.max() >= len(vertices):
-        raise ValueError(f"faces index vertices outside 0..{len(vertices) - 1}")
+        raise SeacolourError(f"faces index vertices outside 0..{len(vertices) - 1}")
     return vertices, faces.astype(np.int64, copy=False)
 
 

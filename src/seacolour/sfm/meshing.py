@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.errors import SeacolourError
 from seacolour.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -52,7 +53,7 @@ def up_direction(rotations: np.ndarray) -> np.ndarray:
     mean = axes.mean(axis=0)
     norm = np.linalg.norm(mean)
     if norm < 1e-6:
-        raise ValueError("cameras look in all directions: no up direction for a heightfield")
+        raise SeacolourError("cameras look in all directions: no up direction for a heightfield")
     return -mean / norm
 
 
@@ -139,21 +140,21 @@ def heightfield_mesh(points: np.ndarray, up: np.ndarray, *, max_edge: float = 5.
 
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (P, 3), got {points.shape}")
+        raise SeacolourError(f"points must have shape (P, 3), got {points.shape}")
     points = points[np.isfinite(points).all(axis=1)]
     if np.isfinite(outlier_threshold):
         points = points[~height_outliers(points, up, threshold=outlier_threshold)]
     if len(points) < 3:
-        raise ValueError(f"points: need at least 3 points for a mesh, got {len(points)}")
+        raise SeacolourError(f"points: need at least 3 points for a mesh, got {len(points)}")
     local = points @ _frame(up).T
     xy = local[:, :2]
     try:
         faces = Delaunay(xy).simplices.astype(np.int64)
     except QhullError as exc:
-        raise ValueError(f"points: cannot triangulate ({str(exc).splitlines()[0]})") from None
+        raise SeacolourError(f"points: cannot triangulate ({str(exc).splitlines()[0]})") from None
     faces = _trim_long_edges(xy, faces, _spacing(xy, k), max_edge)
     if len(faces) == 0:
-        raise ValueError("points: no triangle left after trimming long edges")
+        raise SeacolourError("points: no triangle left after trimming long edges")
     c = xy[faces]
     area = ((c[:, 1, 0] - c[:, 0, 0]) * (c[:, 2, 1] - c[:, 0, 1])
             - (c[:, 2, 0] - c[:, 0, 0]) * (c[:, 1, 1] - c[:, 0, 1]))
@@ -201,7 +202,7 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, *, depth: int = 9,
 
     points = np.asarray(points, dtype=np.float64)
     if len(points) < 3:
-        raise ValueError(f"points: need at least 3 points for a mesh, got {len(points)}")
+        raise SeacolourError(f"points: need at least 3 points for a mesh, got {len(points)}")
     offset = points.mean(axis=0)
     with tempfile.TemporaryDirectory() as tmp:
         src, dst = Path(tmp) / "points.ply", Path(tmp) / "mesh.ply"
@@ -224,12 +225,12 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, *, depth: int = 9,
     vertices = np.asarray(mesh.vertices, dtype=np.float64) + offset
     faces = np.asarray(mesh.faces, dtype=np.int64)
     if len(faces) == 0:
-        raise ValueError("points: Poisson reconstruction produced no surface")
+        raise SeacolourError("points: Poisson reconstruction produced no surface")
     spacing = float(np.mean(_spacing(points, k)))
     dist, _ = cKDTree(points).query(vertices[faces].mean(axis=1))
     faces = faces[dist <= max_distance * spacing]
     if len(faces) == 0:
-        raise ValueError("points: no face of the Poisson surface near the points")
+        raise SeacolourError("points: no face of the Poisson surface near the points")
     used = np.unique(faces)
     remap = np.full(len(vertices), -1, np.int64)
     remap[used] = np.arange(len(used))
@@ -357,7 +358,7 @@ def survey_geometry(points: np.ndarray, centres: np.ndarray, axes: np.ndarray, *
     points = np.asarray(points, dtype=np.float64)
     points = points[np.isfinite(points).all(axis=1)]
     if len(points) < 3:
-        raise ValueError(f"points: need at least 3 points to fit a surface, got {len(points)}")
+        raise SeacolourError(f"points: need at least 3 points to fit a surface, got {len(points)}")
     centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
     axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
     axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
@@ -452,13 +453,13 @@ def build_mesh(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | None 
     from seacolour.survey.io import SurveyError
 
     if method not in MESH_METHODS:
-        raise ValueError(f"build_mesh method must be one of {', '.join(MESH_METHODS)}, "
-                         f"got {method!r}")
+        raise SeacolourError(f"build_mesh method must be one of {', '.join(MESH_METHODS)}, "
+                             f"got {method!r}")
     root = Path(survey_root)
     sfm_dir = Path(sfm) if sfm is not None else root / "sfm"
     path = Path(out) if out is not None else root / "mesh.ply"
     if path.exists() and not overwrite:
-        raise ValueError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
+        raise SeacolourError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
     views = read_model(sfm_dir)
     sparse = read_points(sfm_dir)
     xyz = sparse.xyz

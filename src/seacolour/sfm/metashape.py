@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.errors import SeacolourError
 from seacolour.sfm.model import Camera, View
 from seacolour.survey.io import SurveyError, write_bytes_atomic
 
@@ -95,7 +96,7 @@ def _orthonormal(rotation: np.ndarray) -> np.ndarray:
     u, _, vt = np.linalg.svd(rotation)
     r = u @ vt
     if np.linalg.det(r) < 0:
-        raise ValueError("not a rotation")
+        raise SeacolourError("not a rotation")
     return r
 
 
@@ -118,7 +119,7 @@ def _similarity(path: Path, node: ET.Element | None, what: str) -> Similarity | 
         sc = node.find("scale")
         scale = 1.0 if sc is None else float(_floats(path, sc.text, 1, f"{what} scale")[0])
         if not np.isfinite(scale) or scale <= 0:
-            raise ValueError("scale must be positive")
+            raise SeacolourError("scale must be positive")
         return _orthonormal(rotation), translation, scale
     except (ValueError, np.linalg.LinAlgError) as exc:
         raise SurveyError(f"{path}: invalid {what} ({exc})") from None
@@ -306,8 +307,8 @@ def _calibration_xml(camera: Camera) -> tuple[str, dict[str, float]]:
             dist = {"k1": p[4], "k2": p[5], "p1": p[7], "p2": p[6]}
         if model == "FULL_OPENCV":
             if any(p[9:12]):
-                raise ValueError(f"camera model {model} with rational terms k4..k6 has no "
-                                 "Metashape equivalent")
+                raise SeacolourError(f"camera model {model} with rational terms k4..k6 has no "
+                                     "Metashape equivalent")
             dist["k3"] = p[8]
         kind = "frame"
     elif model == "OPENCV_FISHEYE":
@@ -315,7 +316,7 @@ def _calibration_xml(camera: Camera) -> tuple[str, dict[str, float]]:
         dist = dict(zip(("k1", "k2", "k3", "k4"), p[4:8], strict=True))
         kind = "fisheye"
     else:
-        raise ValueError(f"camera model {model} has no Metashape equivalent")
+        raise SeacolourError(f"camera model {model} has no Metashape equivalent")
     values = {"f": fy, "cx": cx - w / 2, "cy": cy - h / 2, "b1": fx - fy, **dist}
     return kind, values
 

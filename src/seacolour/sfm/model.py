@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.errors import SeacolourError
 from seacolour.survey.io import SurveyError, write_bytes_atomic
 
 
@@ -47,8 +48,8 @@ class Camera:
             return pycolmap.Camera(model=self.model, width=self.width, height=self.height,
                                    params=list(self.params))
         except Exception as exc:
-            raise ValueError(f"unsupported camera model {self.model!r} with params "
-                             f"{self.params}: {exc}") from None
+            raise SeacolourError(f"unsupported camera model {self.model!r} with params "
+                                 f"{self.params}: {exc}") from None
 
     def img_from_cam(self, points: np.ndarray) -> np.ndarray:
         """Project camera-frame points ``(N, 3)`` (z > 0) to pixel coordinates ``(N, 2)``."""
@@ -246,6 +247,22 @@ def _text_lines(path: Path) -> list[str]:
                            ) from None
 
 
+#: Largest image side a camera may declare (pycolmap reads a negative size as a huge one).
+_MAX_SIDE = 1 << 20
+
+
+def _bad_camera_size(folder: Path, camera_id: int, width: int, height: int) -> None:
+    """Raise for a camera of an impossible size, naming the line of a text model."""
+    text = folder / "cameras.txt"
+    if text.is_file():
+        try:
+            _check_cameras(text)
+        except _TextProblem as exc:
+            raise SurveyError(str(exc)) from None
+    raise SurveyError(f"{folder}: camera {camera_id} declares {width}x{height} pixels "
+                      f"(each side must be 1 to {_MAX_SIDE})")
+
+
 class _TextProblem(Exception):
     def __init__(self, path: Path, line: int | None, problem: str) -> None:
         where = f"{path}: line {line}" if line is not None else str(path)
@@ -403,6 +420,8 @@ def read_model(folder: str | os.PathLike) -> list[View]:
     for image_id in sorted(rec.reg_image_ids()):
         image = rec.image(image_id)
         cam = rec.camera(image.camera_id)
+        if not (0 < int(cam.width) <= _MAX_SIDE and 0 < int(cam.height) <= _MAX_SIDE):
+            _bad_camera_size(folder, image.camera_id, int(cam.width), int(cam.height))
         pose = image.cam_from_world()
         camera = Camera(cam.model.name, int(cam.width), int(cam.height),
                         tuple(float(p) for p in cam.params))

@@ -69,6 +69,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.errors import SeacolourError
 from seacolour.progress import Progress
 from seacolour.sfm.model import Camera
 from seacolour.survey.io import ImageOptions, SurveyError, write_bytes_atomic
@@ -132,7 +133,7 @@ def parse_scale_from(text: str) -> ScaleFrom:
     forms = "baseline=METRES, baseline=METRES:IMAGE_A,IMAGE_B or nav=FILE"
     key, sep, value = str(text).partition("=")
     if not sep or not value:
-        raise ValueError(f"scale_from must be {forms}, got {text!r}")
+        raise SeacolourError(f"scale_from must be {forms}, got {text!r}")
     key = key.strip().lower()
     if key == "nav":
         return NavScale(Path(value))
@@ -141,17 +142,17 @@ def parse_scale_from(text: str) -> ScaleFrom:
         try:
             distance = float(metres)
         except ValueError:
-            raise ValueError(f"scale_from baseline must be a distance in metres, got {text!r}"
-                             ) from None
+            raise SeacolourError(f"scale_from baseline must be a distance in metres, got {text!r}"
+                                 ) from None
         if not math.isfinite(distance) or distance <= 0:
-            raise ValueError(f"scale_from baseline must be positive, got {text!r}")
+            raise SeacolourError(f"scale_from baseline must be positive, got {text!r}")
         if not names:
             return BaselineScale(distance)
         parts = [p.strip() for p in names.split(",")]
         if len(parts) != 2 or not all(parts):
-            raise ValueError(f"scale_from baseline pair must be IMAGE_A,IMAGE_B, got {text!r}")
+            raise SeacolourError(f"scale_from baseline pair must be IMAGE_A,IMAGE_B, got {text!r}")
         return BaselineScale(distance, ((parts[0], parts[1]),))
-    raise ValueError(f"scale_from must be {forms}, got {text!r}")
+    raise SeacolourError(f"scale_from must be {forms}, got {text!r}")
 
 
 def read_nav(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -224,14 +225,14 @@ def similarity_transform(src: np.ndarray, dst: np.ndarray, *, allow_reflection: 
     src = np.asarray(src, dtype=np.float64)
     dst = np.asarray(dst, dtype=np.float64)
     if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
-        raise ValueError(f"src and dst must both be (N >= 3, 3), got {src.shape} and "
-                         f"{dst.shape}")
+        raise SeacolourError(f"src and dst must both be (N >= 3, 3), got {src.shape} and "
+                             f"{dst.shape}")
     mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
     a, b = src - mu_s, dst - mu_d
     var = (a ** 2).sum() / len(a)
     u, d, vt = np.linalg.svd(b.T @ a / len(a))
     if var <= 0 or d[1] <= 1e-12 * max(d[0], 1e-300):
-        raise ValueError("src points are coincident or collinear: no unique similarity")
+        raise SeacolourError("src points are coincident or collinear: no unique similarity")
     sign = np.ones(3)
     if not allow_reflection and np.linalg.det(u) * np.linalg.det(vt) < 0:
         sign[2] = -1
@@ -386,16 +387,16 @@ def _intrinsics(intrinsics, camera_model: str, size: tuple[int, int]) -> Camera 
         try:
             params = tuple(float(p) for p in intrinsics)
         except (TypeError, ValueError):
-            raise ValueError("intrinsics must be a Camera, a COLMAP model folder or the "
-                             f"parameters of {camera_model}, got {intrinsics!r}") from None
+            raise SeacolourError("intrinsics must be a Camera, a COLMAP model folder or the "
+                                 f"parameters of {camera_model}, got {intrinsics!r}") from None
         camera = Camera(camera_model, width, height, params)
     if (camera.width, camera.height) != (width, height):
-        raise ValueError(f"intrinsics are for {camera.width}x{camera.height} images but the "
-                         f"survey images are {width}x{height}")
+        raise SeacolourError(f"intrinsics are for {camera.width}x{camera.height} images but the "
+                             f"survey images are {width}x{height}")
     expected = _n_params(camera.model)
     if expected != len(camera.params):
-        raise ValueError(f"intrinsics: camera model {camera.model} takes {expected} "
-                         f"parameters, got {len(camera.params)}")
+        raise SeacolourError(f"intrinsics: camera model {camera.model} takes {expected} "
+                             f"parameters, got {len(camera.params)}")
     _check_intrinsic_values(camera)
     return camera
 
@@ -405,13 +406,13 @@ def _check_intrinsic_values(camera: Camera) -> None:
     import pycolmap
 
     if not all(math.isfinite(p) for p in camera.params):
-        raise ValueError(f"intrinsics: parameters of {camera.model} must be finite, got "
-                         f"{list(camera.params)}")
+        raise SeacolourError(f"intrinsics: parameters of {camera.model} must be finite, got "
+                             f"{list(camera.params)}")
     probe = pycolmap.Camera.create_from_model_name(1, camera.model, 1.0, 2, 2)
     focal = [camera.params[i] for i in probe.focal_length_idxs()]
     if not all(f > 0 for f in focal):
-        raise ValueError(f"intrinsics: focal length of {camera.model} must be positive, got "
-                         f"{', '.join(f'{f:g}' for f in focal)}")
+        raise SeacolourError(f"intrinsics: focal length of {camera.model} must be positive, got "
+                             f"{', '.join(f'{f:g}' for f in focal)}")
 
 
 def _n_params(model: str) -> int:
@@ -421,8 +422,8 @@ def _n_params(model: str) -> int:
     try:
         return len(pycolmap.Camera.create_from_model_name(1, str(model), 1.0, 2, 2).params)
     except Exception:
-        raise ValueError(f"unsupported camera model {model!r} (not a COLMAP camera model)"
-                         ) from None
+        raise SeacolourError(f"unsupported camera model {model!r} (not a COLMAP camera model)"
+                             ) from None
 
 
 def _survey_images(survey) -> tuple[list[str], tuple[int, int]]:
@@ -658,38 +659,38 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "auto",
 
     survey = discover_survey(survey_root)
     if matcher not in MATCHERS:
-        raise ValueError(f"matcher must be one of {', '.join(MATCHERS[1:])}, got {matcher!r} "
-                         f"(or auto, the default: exhaustive up to {AUTO_EXHAUSTIVE_MAX} "
-                         "images, else sequential)")
+        raise SeacolourError(f"matcher must be one of {', '.join(MATCHERS[1:])}, got {matcher!r} "
+                             f"(or auto, the default: exhaustive up to {AUTO_EXHAUSTIVE_MAX} "
+                             "images, else sequential)")
     if isinstance(scale_from, str):
         scale_from = parse_scale_from(scale_from)
     if scale_from is not None and not isinstance(scale_from, (BaselineScale, NavScale)):
-        raise ValueError(f"scale_from must be a BaselineScale, NavScale or string, got "
-                         f"{scale_from!r}")
+        raise SeacolourError(f"scale_from must be a BaselineScale, NavScale or string, got "
+                             f"{scale_from!r}")
     if matcher == "spatial" and not isinstance(scale_from, NavScale):
-        raise ValueError("matcher 'spatial' needs camera positions: pass scale_from "
-                         "nav=FILE")
+        raise SeacolourError("matcher 'spatial' needs camera positions: pass scale_from "
+                             "nav=FILE")
     for name, value, low in (("overlap", overlap, 1), ("max_features", max_features, 16),
                              ("max_image_size", max_image_size, 64)):
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+            raise SeacolourError(f"{name} must be an integer >= {low}, got {value!r}")
     if not 0 <= float(min_registered) <= 1:
-        raise ValueError(f"min_registered must be in [0, 1], got {min_registered!r}")
+        raise SeacolourError(f"min_registered must be in [0, 1], got {min_registered!r}")
     from seacolour.sfm.meshing import MESH_METHODS
 
     if mesh is not None and mesh != "auto" and mesh not in MESH_METHODS:
-        raise ValueError(f"mesh must be one of {', '.join(MESH_METHODS)} or None, got {mesh!r} "
-                         "(or auto, the default: a heightfield for a downward survey)")
+        raise SeacolourError(f"mesh must be one of {', '.join(MESH_METHODS)} or None, got {mesh!r} "
+                             "(or auto, the default: a heightfield for a downward survey)")
     if vocab_tree is not None and not Path(vocab_tree).is_file():
         # COLMAP aborts the whole process (not an exception) on a missing vocabulary tree.
-        raise ValueError(f"{vocab_tree}: no such vocabulary tree file")
+        raise SeacolourError(f"{vocab_tree}: no such vocabulary tree file")
     sfm_dir = survey.root / "sfm"
     mesh_path = survey.root / "mesh.ply"
     if not overwrite:
         for path in [sfm_dir / f for f in MODEL_FILES] + ([mesh_path] if mesh else []):
             if path.exists():
-                raise ValueError(f"{path} exists; pass overwrite=True (--overwrite) to "
-                                 "replace it")
+                raise SeacolourError(f"{path} exists; pass overwrite=True (--overwrite) to "
+                                     "replace it")
     names, size = _survey_images(survey)
     if len(names) < 2:
         raise SurveyError(f"{survey.images_dir}: SfM needs at least 2 images, got {len(names)}")
@@ -709,11 +710,11 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "auto",
         pairs = scale_from.pairs if scale_from.pairs is not None else stereo_pairs(names)
         unknown = [n for pair in pairs for n in pair if image_stem(n) not in stems]
         if not pairs or unknown:
-            raise ValueError(f"scale_from baseline: image {unknown[0]!r} is not in the survey"
-                             if unknown else "scale_from baseline: no stereo pairs among the "
-                             "images (expected names differing only in a left/right token "
-                             "such as _L_/_R_, left/right or LC/RM); name the pair: "
-                             "baseline=M:A,B")
+            raise SeacolourError(f"scale_from baseline: image {unknown[0]!r} is not in the survey"
+                                 if unknown else "scale_from baseline: no stereo pairs among the "
+                                 "images (expected names differing only in a left/right token "
+                                 "such as _L_/_R_, left/right or LC/RM); name the pair: "
+                                 "baseline=M:A,B")
 
     def report(stage: str, done: int, total: int) -> None:
         if progress is not None:
@@ -926,7 +927,7 @@ def _baseline_scale(rec, spec: BaselineScale) -> float:
     centres = {image_stem(n): c for n, c in _centres(rec).items()}
     pairs = spec.pairs if spec.pairs is not None else stereo_pairs(sorted(centres))
     if not pairs:
-        raise ValueError("scale_from baseline: no stereo pairs among the registered images "
+        raise SeacolourError("scale_from baseline: no stereo pairs among the registered images "
                           "(expected names differing only in a left/right token such as "
                           "_L_/_R_, left/right or LC/RM); name the pair: baseline=M:A,B")
     ratios = []
@@ -934,10 +935,10 @@ def _baseline_scale(rec, spec: BaselineScale) -> float:
         ca, cb = centres.get(image_stem(a)), centres.get(image_stem(b))
         if ca is None or cb is None:
             missing = a if ca is None else b
-            raise ValueError(f"scale_from baseline: image {missing!r} is not registered")
+            raise SeacolourError(f"scale_from baseline: image {missing!r} is not registered")
         distance = float(np.linalg.norm(ca - cb))
         if distance <= 0:
-            raise ValueError(f"scale_from baseline: {a} and {b} have the same centre")
+            raise SeacolourError(f"scale_from baseline: {a} and {b} have the same centre")
         ratios.append(spec.metres / distance)
     return float(np.median(ratios))
 

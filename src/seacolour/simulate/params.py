@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields, replace
 
+from seacolour.errors import SeacolourError
+
 MODELS = ("physical", "eq7")
 BEAMS = ("cos", "reflector")
 
@@ -243,7 +245,7 @@ class SimulationParams:
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
-            raise ValueError(f"model must be one of {', '.join(MODELS)}, got {self.model!r}")
+            raise SeacolourError(f"model must be one of {', '.join(MODELS)}, got {self.model!r}")
         positive = ("grid_spacing", "relief_wavelength", "texture_spacing", "sensor_width",
                     "sensor_height", "focal_px", "altitude", "terrain_following_sigma",
                     "strobe_beam_exponent", "eq7_bump_sigma", "full_well", "exposure_level",
@@ -252,7 +254,7 @@ class SimulationParams:
         for name in positive:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
+                raise SeacolourError(f"{name} must be a positive number, got {value!r}")
         non_negative = ("terrain_margin", "relief_amplitude", "boulder_density",
                         "boulder_height_max", "rugosity_amplitude", "altitude_variation",
                         "attitude_jitter_deg", "track_wander", "strobe_offset",
@@ -264,11 +266,11 @@ class SimulationParams:
         for name in non_negative:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be a non-negative number, got {value!r}")
+                raise SeacolourError(f"{name} must be a non-negative number, got {value!r}")
         for name in ("forward_overlap", "side_overlap"):
             value = getattr(self, name)
             if not 0 <= value < 1:
-                raise ValueError(f"{name} must be in [0, 1), got {value!r}")
+                raise SeacolourError(f"{name} must be in [0, 1), got {value!r}")
         for name, length in (("attenuation", 3), ("backscatter", 3), ("strobe_colour", 3),
                              ("eq7_bump_amplitude", 3), ("eq7_offset", 3),
                              ("eq7_bump_centre", 2), ("boulder_radius", 2),
@@ -276,51 +278,51 @@ class SimulationParams:
                              ("snow_radius_mm", 2)):
             value = getattr(self, name)
             if len(value) != length or any(not math.isfinite(v) or v < 0 for v in value):
-                raise ValueError(f"{name} must be {length} non-negative numbers, got {value!r}")
+                raise SeacolourError(f"{name} must be {length} non-negative numbers, got {value!r}")
         if len(self.strobe_shift) != 6 or any(not math.isfinite(v) for v in self.strobe_shift):
-            raise ValueError(f"strobe_shift must be 6 finite numbers (m), got "
-                             f"{self.strobe_shift!r}")
+            raise SeacolourError(f"strobe_shift must be 6 finite numbers (m), got "
+                                 f"{self.strobe_shift!r}")
         if self.strobe_beam not in BEAMS:
-            raise ValueError(f"strobe_beam must be one of {', '.join(BEAMS)}, "
-                             f"got {self.strobe_beam!r}")
+            raise SeacolourError(f"strobe_beam must be one of {', '.join(BEAMS)}, "
+                                 f"got {self.strobe_beam!r}")
         if not max(self.strobe_power) > 0 and not max(self.ambient) > 0:
-            raise ValueError(f"strobe_power must have a positive entry unless there is "
-                             f"ambient light, got {self.strobe_power!r}")
+            raise SeacolourError(f"strobe_power must have a positive entry unless there is "
+                                 f"ambient light, got {self.strobe_power!r}")
         if self.ambient_variation >= 1:
-            raise ValueError(f"ambient_variation must be below 1, got "
-                             f"{self.ambient_variation!r}")
+            raise SeacolourError(f"ambient_variation must be below 1, got "
+                                 f"{self.ambient_variation!r}")
         low, high = self.snow_radius_mm
         if not 0 < low <= high:
-            raise ValueError(f"snow_radius_mm must be (min, max) with 0 < min <= max, "
-                             f"got {self.snow_radius_mm!r}")
+            raise SeacolourError(f"snow_radius_mm must be (min, max) with 0 < min <= max, "
+                                 f"got {self.snow_radius_mm!r}")
         if (isinstance(self.mesh_decimation, bool) or not isinstance(self.mesh_decimation, int)
                 or self.mesh_decimation < 1):
-            raise ValueError(f"mesh_decimation must be an integer >= 1, got "
-                             f"{self.mesh_decimation!r}")
+            raise SeacolourError(f"mesh_decimation must be an integer >= 1, got "
+                                 f"{self.mesh_decimation!r}")
         if self.model == "eq7":
             for name in ("ambient", "marine_snow"):
                 value = getattr(self, name)
                 if (max(value) if isinstance(value, tuple) else value) > 0:
-                    raise ValueError(f"{name} needs model='physical' (Eq. 7 has no such "
-                                     f"term), got {value!r}")
+                    raise SeacolourError(f"{name} needs model='physical' (Eq. 7 has no such "
+                                         f"term), got {value!r}")
         if not 0 <= self.top_crust <= 1:
-            raise ValueError(f"top_crust must be in [0, 1], got {self.top_crust!r}")
+            raise SeacolourError(f"top_crust must be in [0, 1], got {self.top_crust!r}")
         low, high = self.top_crust_height
         if not 0 <= low < high:
-            raise ValueError(f"top_crust_height must be (low, high) with 0 <= low < high, "
-                             f"got {self.top_crust_height!r}")
+            raise SeacolourError(f"top_crust_height must be (low, high) with 0 <= low < high, "
+                                 f"got {self.top_crust_height!r}")
         low, high = self.boulder_radius
         if not 0 < low <= high:
-            raise ValueError(f"boulder_radius must be (min, max) with 0 < min <= max, "
-                             f"got {self.boulder_radius!r}")
+            raise SeacolourError(f"boulder_radius must be (min, max) with 0 < min <= max, "
+                                 f"got {self.boulder_radius!r}")
         if not self.rugosity_wavelengths or min(self.rugosity_wavelengths) <= 0:
-            raise ValueError("rugosity_wavelengths must be positive lengths, "
-                             f"got {self.rugosity_wavelengths!r}")
+            raise SeacolourError("rugosity_wavelengths must be positive lengths, "
+                                 f"got {self.rugosity_wavelengths!r}")
         if not 8 <= self.bit_depth <= 16:
-            raise ValueError(f"bit_depth must be between 8 and 16, got {self.bit_depth!r}")
+            raise SeacolourError(f"bit_depth must be between 8 and 16, got {self.bit_depth!r}")
         if self.altitude_variation >= self.altitude:
-            raise ValueError(f"altitude_variation must be below altitude ({self.altitude}), "
-                             f"got {self.altitude_variation!r}")
+            raise SeacolourError(f"altitude_variation must be below altitude ({self.altitude}), "
+                                 f"got {self.altitude_variation!r}")
 
     @classmethod
     def from_dict(cls, data: dict) -> SimulationParams:
@@ -328,7 +330,7 @@ class SimulationParams:
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
-            raise ValueError(f"unknown simulation parameters: {', '.join(unknown)}")
+            raise SeacolourError(f"unknown simulation parameters: {', '.join(unknown)}")
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 

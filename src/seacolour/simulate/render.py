@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from seacolour.errors import SeacolourError
 from seacolour.ranges import RayCaster
 from seacolour.sfm.model import Camera, View
 from seacolour.simulate.params import BEAMS, SimulationParams
@@ -191,8 +192,8 @@ def exposure_gain(params: SimulationParams) -> float:
             return 1.0  # strobes off: the ambient light is in read units, no gain to set
     peak = float(ref.max())
     if not peak > 0:
-        raise ValueError("the parameters give a black image (strobe_colour or "
-                         "eq7_bump_amplitude zero?)")
+        raise SeacolourError("the parameters give a black image (strobe_colour or "
+                             "eq7_bump_amplitude zero?)")
     return params.exposure_level / peak
 
 

@@ -14,6 +14,7 @@ from functools import cached_property
 
 import numpy as np
 
+from seacolour.errors import SeacolourError
 from seacolour.simulate.params import SimulationParams
 
 # Material colours (linear RGB, before the per-channel grey normalisation).
@@ -185,7 +186,7 @@ def make_terrain(params: SimulationParams, extent: tuple[float, float, float, fl
     """
     xmin, ymin, xmax, ymax = extent
     if not (xmax > xmin and ymax > ymin):
-        raise ValueError(f"extent must have xmax > xmin and ymax > ymin, got {extent!r}")
+        raise SeacolourError(f"extent must have xmax > xmin and ymax > ymin, got {extent!r}")
     h = params.grid_spacing
     nx = int(np.ceil((xmax - xmin) / h)) + 1
     ny = int(np.ceil((ymax - ymin) / h)) + 1

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from seacolour.guard import OutputPathError
+from seacolour.errors import SeacolourError
+from seacolour.guard import OutputPathError, check_not_in_use
 from seacolour.progress import track
 from seacolour.ranges import RayCaster
 from seacolour.sfm.mesh import write_ply
@@ -89,27 +90,27 @@ def _check_args(out, preset, n_images, size, seed, progress) -> tuple[Path, Simu
     elif isinstance(preset, str) and preset in PRESETS:
         params = PRESETS[preset]
     else:
-        raise ValueError(f"preset must be one of {', '.join(PRESETS)} or a SimulationParams, "
-                         f"got {preset!r}")
+        raise SeacolourError(f"preset must be one of {', '.join(PRESETS)} or a SimulationParams, "
+                             f"got {preset!r}")
     if (isinstance(n_images, bool) or not isinstance(n_images, numbers.Integral)
             or not 2 <= n_images <= MAX_N_IMAGES):
-        raise ValueError(f"n_images must be an integer from 2 to {MAX_N_IMAGES}, "
-                         f"got {n_images!r}")
+        raise SeacolourError(f"n_images must be an integer from 2 to {MAX_N_IMAGES}, "
+                             f"got {n_images!r}")
     try:
         width, height = size
     except (TypeError, ValueError):
-        raise ValueError(f"size must be (width, height), got {size!r}") from None
+        raise SeacolourError(f"size must be (width, height), got {size!r}") from None
     for side in (width, height):
         if (isinstance(side, bool) or not isinstance(side, numbers.Integral)
                 or not 8 <= side <= MAX_SIDE):
-            raise ValueError(f"size must be two integers from 8 to {MAX_SIDE} "
-                             f"(width, height), got {size!r}")
+            raise SeacolourError(f"size must be two integers from 8 to {MAX_SIDE} "
+                                 f"(width, height), got {size!r}")
     if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        raise SeacolourError(f"seed must be a non-negative integer, got {seed!r}")
     if progress is not None and not callable(progress):
-        raise ValueError(f"progress must be callable or None, got {progress!r}")
+        raise SeacolourError(f"progress must be callable or None, got {progress!r}")
     if not isinstance(out, (str, os.PathLike)) or not str(out):
-        raise ValueError(f"out must be a folder path, got {out!r}")
+        raise SeacolourError(f"out must be a folder path, got {out!r}")
     return Path(out), params, (int(width), int(height))
 
 
@@ -125,18 +126,20 @@ def _check_folder(path: Path, name: str, overwrite: bool, ours: tuple[str, ...])
     """Refuse a file, a non-empty folder unless ``overwrite``, and with ``overwrite`` a
     folder holding any of ``ours`` that is not a simulator output (no :data:`MARKER`)."""
     if path.exists() and not path.is_dir():
-        raise ValueError(f"{name} {str(path)!r} exists and is not a folder")
+        raise SeacolourError(f"{name} {str(path)!r} exists and is not a folder")
     if not path.is_dir() or not any(path.iterdir()):
         return
     if not overwrite:
-        raise ValueError(f"{name} {str(path)!r} is not empty; pass overwrite=True to "
-                         "replace a simulated survey there")
+        raise SeacolourError(f"{name} {str(path)!r} is not empty; pass overwrite=True to "
+                             "replace a simulated survey there")
     doomed = [entry for entry in ours if entry != MARKER
               and ((path / entry).exists() or (path / entry).is_symlink())]
     if doomed and not _simulated(path):
         raise OutputPathError(f"{path}: not a simulated survey (no {MARKER}); overwrite "
                               f"would delete its {', '.join(doomed)}: refusing (remove them "
                               "yourself or simulate into another folder)")
+    if doomed:
+        check_not_in_use(path)  # a job reading this survey (fit holds SURVEY/seacolour)
 
 
 def _simulated(path: Path) -> bool:

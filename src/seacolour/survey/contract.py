@@ -84,12 +84,20 @@ def files_by_stem(folder: Path, suffixes: tuple[str, ...]
                   ) -> tuple[dict[str, Path], list[Path]]:
     """The files of ``folder`` with one of ``suffixes``, by stem, and the other files.
 
-    Hidden files and folders are skipped; two files with the same stem are an error.
+    Hidden files and folders are skipped; two files with the same stem, and an entry with
+    one of ``suffixes`` that is not a regular file (a FIFO, a broken link), are errors.
     """
     found: dict[str, Path] = {}
     ignored: list[Path] = []
     for entry in sorted(folder.iterdir()):
-        if entry.name.startswith(".") or not entry.is_file():
+        if entry.name.startswith("."):
+            continue
+        if not entry.is_file():
+            # A subfolder is skipped; an entry named as data that is no readable file (a
+            # FIFO, a device, a broken or looping link) would be dropped unnoticed.
+            if entry.suffix.lower() in suffixes and not entry.is_dir():
+                raise SurveyError(f"{entry}: not a regular file (a FIFO, a device or a broken "
+                                  "link)")
             continue
         if entry.suffix.lower() not in suffixes:
             ignored.append(entry)

@@ -45,6 +45,8 @@ from io import BytesIO
 from pathlib import Path
 from typing import IO, Any, NamedTuple
 
+from seacolour.errors import SeacolourError
+
 # Imported as a module, not by name, so that io.py may import this module at its top level.
 from seacolour.survey import io as survey_io
 
@@ -668,7 +670,7 @@ def detect_encoding(meta: ImageMetadata | None, dtype_bits: int) -> Encoding:
     'EXIF ColorSpace is sRGB'
     """
     if dtype_bits < 1:
-        raise ValueError(f"dtype_bits must be positive, got {dtype_bits!r}")
+        raise SeacolourError(f"dtype_bits must be positive, got {dtype_bits!r}")
     meta = meta or ImageMetadata()
     if meta.icc:
         description = meta.icc_description

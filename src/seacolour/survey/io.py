@@ -122,9 +122,9 @@ class ImageOptions:
 
     def __post_init__(self) -> None:
         if self.bit_depth is not None and not 8 <= int(self.bit_depth) <= 16:
-            raise ValueError(f"bit_depth must be between 8 and 16, got {self.bit_depth!r}")
+            raise SeacolourError(f"bit_depth must be between 8 and 16, got {self.bit_depth!r}")
         if self.bayer is not None and self.bayer.upper() not in BAYER_PATTERNS:
-            raise ValueError(
+            raise SeacolourError(
                 f"bayer must be one of {', '.join(BAYER_PATTERNS)}, got {self.bayer!r}"
             )
         _check_limit(self.max_pixels)
@@ -133,7 +133,7 @@ class ImageOptions:
 def _check_limit(max_pixels: object) -> float:
     if isinstance(max_pixels, bool) or not isinstance(max_pixels, (int, float)) \
             or not math.isfinite(max_pixels) or max_pixels < 1:
-        raise ValueError(f"max_pixels must be a number >= 1, got {max_pixels!r}")
+        raise SeacolourError(f"max_pixels must be a number >= 1, got {max_pixels!r}")
     return float(max_pixels)
 
 
@@ -618,6 +618,10 @@ def _atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
     except OSError as exc:
         raise WriteError(exc.errno, f"{path.parent}: cannot create folder "
                                     f"({exc.strerror or exc})") from None
+    if path.exists() and not path.is_symlink() and not path.is_file():
+        # a folder, a device (/dev/full), a FIFO: the rename would replace it by a file
+        raise WriteError(errno.EEXIST, f"{path}: exists and is not a regular file; refusing "
+                                       "to replace it")
     try:
         fd, tmp_name = tempfile.mkstemp(prefix=f"{TEMP_PREFIX}{path.stem}.",
                                         suffix=path.suffix, dir=path.parent)
@@ -673,14 +677,14 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray, fmt: str = "png16", *,
     """
     path = Path(path)
     if fmt not in IMAGE_FORMATS:
-        raise ValueError(f"fmt must be one of {', '.join(IMAGE_FORMATS)}, got {fmt!r}")
+        raise SeacolourError(f"fmt must be one of {', '.join(IMAGE_FORMATS)}, got {fmt!r}")
     if path.suffix.lower() not in IMAGE_FORMATS[fmt]:
-        raise ValueError(f"path suffix {path.suffix!r} does not match fmt {fmt!r}")
+        raise SeacolourError(f"path suffix {path.suffix!r} does not match fmt {fmt!r}")
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise ValueError(f"rgb must have shape (H, W, 3), got {rgb.shape}")
+        raise SeacolourError(f"rgb must have shape (H, W, 3), got {rgb.shape}")
     if encoding not in ENCODINGS:
-        raise ValueError(f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
+        raise SeacolourError(f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
     clean = np.clip(np.nan_to_num(rgb.astype(np.float32), nan=0.0), 0.0, 1.0)
     if encoding == "srgb":
         clean = linear_to_srgb(clean)
@@ -708,7 +712,7 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray, fmt: str = "png16", *,
         bgr = np.round(clean[..., ::-1] * 255.0).astype(np.uint8)
         ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
     if not ok:
-        raise ValueError(f"{path}: could not encode image as {fmt}")
+        raise SeacolourError(f"{path}: could not encode image as {fmt}")
     data = buf.tobytes()
     if meta is not None:
         from seacolour.survey.encoding import copy_metadata_jpeg, png_with_metadata
@@ -740,7 +744,7 @@ def write_range(path: str | os.PathLike, ranges: np.ndarray) -> Path:
     path = Path(path)
     ranges = np.asarray(ranges, dtype=np.float32)
     if ranges.ndim != 2:
-        raise ValueError(f"ranges must be a 2-D array, got shape {ranges.shape}")
+        raise SeacolourError(f"ranges must be a 2-D array, got shape {ranges.shape}")
     suffix = path.suffix.lower()
     if suffix in (".tif", ".tiff"):
         return write_float_tiff(path, ranges)
@@ -755,5 +759,5 @@ def write_range(path: str | os.PathLike, ranges: np.ndarray) -> Path:
                 exr.write(str(tmp))
 
         return _atomic_write(path, _write_exr)
-    raise ValueError(f"unsupported range-map suffix {path.suffix!r} "
-                     f"(supported: {', '.join(RANGE_SUFFIXES)})")
+    raise SeacolourError(f"unsupported range-map suffix {path.suffix!r} "
+                         f"(supported: {', '.join(RANGE_SUFFIXES)})")
