@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
+
 import numpy as np
 import pytest
 
@@ -13,7 +16,13 @@ from seacolour.correspondence import (
     structure_kept,
     track_inconsistency,
 )
-from seacolour.exposure import STROBE_POWER, ExposureFit, exposure_from_values, fit_exposure
+from seacolour.exposure import (
+    MAX_STROBE_POWER,
+    STROBE_POWER,
+    ExposureFit,
+    exposure_from_values,
+    fit_exposure,
+)
 from seacolour.selection import CandidateScore, choose_mode
 from seacolour.survey.io import read_image
 
@@ -195,9 +204,75 @@ def test_an_auto_exposure_that_hides_the_fall_off_between_frames_is_measured(aut
     assert ExposureFit.from_dict(fit.to_dict()).frame_power == pytest.approx(fit.frame_power)
 
 
+def _frames(rng, n_images, per_image, power, *, field_angle, relief, frame_noise=0.0,
+            altitudes=(1.5, 3.5)):
+    """Tracks of a downward survey: each point seen by 3 consecutive frames from
+    ``altitudes`` (m), at a field angle, over relief; brightness d^-power and lens vignetting in
+    the squared distance from the image centre, with errors shared by a frame's
+    observations (sunlight's caustics: a pattern over the frame that changes from frame
+    to frame, ``frame_noise`` in log units)."""
+    altitude = rng.uniform(*altitudes, n_images)
+    point = np.concatenate([np.arange(i * per_image // 3, i * per_image // 3 + per_image)
+                            for i in range(n_images)])
+    image = np.repeat(np.arange(n_images), per_image)
+    r2 = rng.uniform(0.0, 1.0, len(point))
+    height = rng.uniform(-relief, relief, point.max() + 1)[point]
+    d = (altitude[image] - height) * np.sqrt(1.0 + field_angle * r2)
+    caustics = rng.normal(0, frame_noise, n_images)[image] * (r2 - 0.5)
+    y = (0.3 * rng.uniform(0.2, 0.8, point.max() + 1)[point] * d ** -power
+         * np.exp(-0.3 * r2 + rng.normal(0, 0.02, len(d)) + caustics))
+    fit = fit_exposure(y[:, None] * np.ones(3), point, image,
+                       [f"i{k}" for k in range(n_images)],
+                       covariates=np.column_stack([np.log(d), d, r2]), range_terms=(0, 1))
+    return fit
+
+
+@pytest.mark.parametrize("power", [2.5, 0.3])
+def test_the_fall_off_is_known_with_its_error_where_range_varies_on_its_own(power):
+    """Relief and altitude change the range apart from the field angle: the fall-off's
+    error is small and the evidence names the lighting."""
+    fit = _frames(np.random.default_rng(7), 30, 150, power, field_angle=0.5, relief=0.4)
+    assert fit.range_power == pytest.approx(power, abs=0.3)
+    assert 0 < fit.range_power_error < 0.3
+    assert fit.lighting_evidence == ("strobes" if power > STROBE_POWER else "none")
+    assert "+/-" in fit.fall_off
+
+
+def test_a_fall_off_the_views_cannot_measure_is_unclear_not_a_verdict():
+    """A flat floor seen through a wide lens from one altitude, 20 frames under caustics:
+    range is the field angle, which vignetting also follows. The error (or a fall-off no
+    lighting gives) says so, and no lighting is claimed (on 20 sunlit real frames the point
+    estimate moved from d^-1.2 to past d^-1.75 between SfM runs)."""
+    for seed in range(5):
+        fit = _frames(np.random.default_rng(seed), 20, 100, 0.3, field_angle=2.0,
+                      relief=0.0, frame_noise=0.3, altitudes=(2.0, 2.05))
+        assert fit.range_power_error > 0.5 or abs(fit.range_power) > MAX_STROBE_POWER
+        assert fit.lighting_evidence == "unclear"
+        assert not fit.held_by_camera
+        assert fit.free_gains  # exposure-only gains kept: strobes are not shown
+
+
+def test_the_fall_off_error_covers_the_truth():
+    """Over repeated surveys with per-frame errors, the truth lies within two standard
+    errors of the fall-off about as often as it should (>= 85% of 40; 95% nominal)."""
+    rng = np.random.default_rng(9)
+    inside = []
+    for _ in range(40):
+        fit = _frames(rng, 15, 60, 2.0, field_angle=0.8, relief=0.15, frame_noise=0.05)
+        inside.append(abs(fit.range_power - 2.0) < 2 * fit.range_power_error)
+    assert np.mean(inside) >= 0.85
+
+
 def test_exposure_fit_survives_its_serialisation():
     fit = ExposureFit({"a": 0.5, "b": 2.0}, "correspondences", 10, 0.1, (), 2.0, True, 2.2,
-                      {"a": 0.6, "b": 1.6})
+                      {"a": 0.6, "b": 1.6}, 1.1, 0.4)
     assert ExposureFit.from_dict(fit.to_dict()) == fit
+    unmeasurable = dataclasses.replace(fit, range_power_error=float("inf"))
+    assert ExposureFit.from_dict(json.loads(json.dumps(unmeasurable.to_dict()))) == unmeasurable
+    assert unmeasurable.lighting_evidence == "unclear"
+    assert ExposureFit.from_dict({**fit.to_dict(), "range_power_error": None}
+                                 ).range_power_error == float("inf")
+    old = {k: v for k, v in fit.to_dict().items() if k != "range_power_error"}
+    assert ExposureFit.from_dict(old).lighting_evidence == "strobes"  # as models were read
     with pytest.raises(ValueError, match="finite and positive"):
         ExposureFit.from_dict({**fit.to_dict(), "free_gains": {"a": -1.0}})

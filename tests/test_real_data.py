@@ -42,8 +42,15 @@ def test_whitepoint_sfm_then_run_with_defaults(tmp_path):
     # the assumptions that do not hold, said with their numbers
     from seacolour.model import load_model
 
-    notes = " ".join(load_model(tmp_path / "run" / "model.npz").survey["assumptions"])
-    assert "only 20 images per pixel" in notes and "no strobes?" in notes
+    model = load_model(tmp_path / "run" / "model.npz")
+    notes = " ".join(model.survey["assumptions"])
+    assert "only 20 images per pixel" in notes
+    # Sunlit, no strobes; 20 frames from one altitude cannot show it (the fall-off moved
+    # from d^-1.2 to past d^-1.75 between SfM runs, +/- 1): said so with its error, and
+    # neither strobes nor an auto-exposure claimed from it
+    assert model.exposure.lighting_evidence in ("none", "unclear"), model.exposure.fall_off
+    assert "+/-" in notes and "fits sunlight only" in notes
+    assert "auto-exposure?" not in notes
     # JPEG in, JPEG out: same names, size and 8-bit sRGB encoding
     for source in sorted((survey / "images").iterdir()):
         out = tmp_path / "run" / "images" / source.name

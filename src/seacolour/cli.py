@@ -356,6 +356,10 @@ def _print_metrics(rows: dict[str, dict]) -> None:
     Console().print(table)
 
 
+_EVIDENCE_WORDS = {"strobes": " (strobes)", "none": " (no strobes)",
+                   "unclear": " (cannot tell strobes from sunlight)"}
+
+
 def _selection_lines(selection: dict | None) -> list[str]:
     """How --mode auto chose, one line per candidate."""
     if not selection:
@@ -1040,7 +1044,8 @@ def inspect(
         lines.append(f"exposure ({exposure['source']}): {len(gains)} images, brightest/darkest "
                      f"{exposure['spread']:.2f}x"
                      + (f", residual {exposure['residual']:.3f} (log); brightness falls "
-                        f"with range as d^-{exposure.get('range_power', 0):.1f}"
+                        f"with range as {exposure.get('fall_off', '?')}"
+                        + _EVIDENCE_WORDS.get(exposure.get("lighting_evidence", ""), "")
                         if exposure["source"] == "correspondences" else ""))
         free = exposure.get("free_gains") or {}
         if free:

@@ -29,14 +29,23 @@ __all__ = ["ExposureFit", "exposure_from_values", "fit_exposure"]
 _DARK = 2.0 / 255.0  # below: log luminance is mostly noise and quantisation
 _BRIGHT = 0.98  # above, in any channel: clipped, the ratio is wrong
 STROBE_POWER = 1.75
-#: Below this share of the tracks' fall-off with range, the frames' own brightness is taken
-#: to be held by the camera (auto-exposure; :attr:`ExposureFit.held_by_camera`).
-AUTO_EXPOSURE_SHARE = 0.5
 """Fall-off with range, as the power ``p`` of an equivalent ``d**-p``, below which the lighting
 does not look like camera-mounted strobes: those fall off about as the inverse square or
 faster (``p >= 2``, more with the attenuation on the light's path; 3.3 measured on the
 simulator), sunlight only with the water's attenuation along the view (``p`` about ``b * d``:
-1.4 measured on the sunlit, shallow whitepoint-rov set)."""
+1.2-1.5 +- 0.7 measured on the sunlit, shallow whitepoint-rov set)."""
+#: Below this share of the tracks' fall-off with range, the frames' own brightness is taken
+#: to be held by the camera (auto-exposure; :attr:`ExposureFit.held_by_camera`).
+AUTO_EXPOSURE_SHARE = 0.5
+
+#: Standard errors by which the fall-off must clear ``STROBE_POWER`` to show strobes, or
+#: fall short of it to show none (on 20 real sunlit frames it was d^-1.2 to d^-1.5 +- 0.7
+#: between SfM runs; on the simulator's strobe-lit presets d^-2.2 to d^-3.3 +- 0.07-0.12).
+EVIDENCE_Z = 2.0
+#: Steepest fall-off taken for lighting: the inverse square and the light's own attenuation
+#: (``p`` about ``2 + b * d``: 4 with b = 1/m at 2 m; the simulator's strobes give 3.3).
+#: Steeper is a fit that could not separate range from the frame's other terms.
+MAX_STROBE_POWER = 6.0
 
 
 @dataclass(frozen=True)
@@ -60,16 +69,17 @@ class ExposureFit:
         How much brighter the range terms predict the nearest (5th percentile) surfaces than
         the farthest (95th), as a ratio (1: range does not set brightness).
     range_power : float
-        ``range_effect`` as the power ``p`` of an equivalent ``d**-p`` fall-off.
+        ``range_effect`` as the power ``p`` of an equivalent ``d**-p`` fall-off (negative
+        when brightness rises with range).
     range_constrained : bool
         ``gains`` are kept uncorrelated with the frames' mean range (the survey has range
         maps); ``free_gains`` are not.
     free_gains : dict of str to float
-        With ``range_constrained`` and lighting that does not follow range (``range_power``
-        below ``STROBE_POWER``: no strobes): the gains fitted without that constraint, the
-        best exposure-only normalisation (modes that do not model the lighting use them);
-        they also take the part of the lighting that follows a frame's altitude, which the
-        range modes need to see. Empty otherwise.
+        With ``range_constrained`` and lighting not shown to follow range (no strobes, or
+        not enough range variation to tell, :attr:`lighting_evidence`): the gains fitted
+        without that constraint, the best exposure-only normalisation (modes that do not
+        model the lighting use them); they also take the part of the lighting that follows
+        a frame's altitude, which the range modes need to see. Empty otherwise.
     frame_power : float
         How the frames' own mean brightness falls with their mean range, as the power ``p``
         of ``d**-p`` over the images (None without range terms or range variation between
@@ -77,6 +87,12 @@ class ExposureFit:
         frame by its own brightness (auto-exposure) holds it near 0, and then, in a survey
         seen from one direction, a frame's gain and the water's attenuation cannot be told
         apart from the images (see :func:`fit_exposure`).
+    range_power_error : float
+        Standard error of ``range_power`` (clustered by image; 0 when not measured, as in
+        models written before it was). With little range variation, or range nearly
+        collinear with the distance from the image centre (one viewing direction through a
+        wide lens), it is large and the fall-off tells nothing about the lighting:
+        :attr:`lighting_evidence` says so.
     """
 
     gains: dict[str, float] = field(default_factory=dict)
@@ -89,6 +105,7 @@ class ExposureFit:
     range_power: float = 0.0
     free_gains: dict[str, float] = field(default_factory=dict)
     frame_power: float | None = None
+    range_power_error: float = 0.0
 
     def gain(self, stem: str, free: bool = False) -> float:
         """The factor of image ``stem`` (1 when unknown); ``free``: from ``free_gains``
@@ -97,13 +114,41 @@ class ExposureFit:
         return float(gains.get(stem, 1.0))
 
     @property
+    def fall_off(self) -> str:
+        """``range_power`` as text, with its standard error where measured."""
+        power = f"d^{-self.range_power:+.1f}"
+        if not np.isfinite(self.range_power_error):
+            return f"{power} (its error not measurable)"
+        if self.range_power_error > 0:
+            return f"{power} +/- {self.range_power_error:.1f}"
+        return power
+
+    @property
+    def lighting_evidence(self) -> str:
+        """What the fall-off with range says of the lighting: ``"strobes"`` (``range_power``
+        at least ``STROBE_POWER`` by ``EVIDENCE_Z`` standard errors), ``"none"`` (below it
+        by as many: no camera-mounted strobes), ``"unclear"`` (the data cannot tell, or the
+        fall-off, either way, is steeper than ``MAX_STROBE_POWER``, which no lighting
+        gives), or
+        ``""`` without range-constrained gains."""
+        if not self.range_constrained:
+            return ""
+        margin = EVIDENCE_Z * self.range_power_error
+        if abs(self.range_power) > MAX_STROBE_POWER:
+            return "unclear"  # steeper than any lighting: a degenerate fit, no verdict
+        if self.range_power - margin >= STROBE_POWER:
+            return "strobes"
+        if self.range_power + margin < STROBE_POWER:
+            return "none"
+        return "unclear"
+
+    @property
     def held_by_camera(self) -> bool:
         """The camera held each frame's brightness (unrecorded auto-exposure): with strobe
-        lighting (``range_power >= STROBE_POWER``) the frames' mean brightness falls with
+        lighting shown (:attr:`lighting_evidence`) the frames' mean brightness falls with
         their range by less than ``AUTO_EXPOSURE_SHARE`` of the fall-off the tracks show;
         at a fixed exposure both are the same fall-off."""
-        return (self.range_constrained and self.frame_power is not None
-                and self.range_power >= STROBE_POWER
+        return (self.lighting_evidence == "strobes" and self.frame_power is not None
                 and self.frame_power < AUTO_EXPOSURE_SHARE * self.range_power)
 
     @property
@@ -120,7 +165,10 @@ class ExposureFit:
                 "unconstrained": list(self.unconstrained),
                 "range_effect": self.range_effect, "range_constrained": self.range_constrained,
                 "range_power": self.range_power, "free_gains": dict(self.free_gains),
-                "frame_power": self.frame_power}
+                "frame_power": self.frame_power,
+                # JSON has no infinity: None is an error that could not be measured
+                "range_power_error": (self.range_power_error
+                                      if np.isfinite(self.range_power_error) else None)}
 
     @classmethod
     def from_dict(cls, data: dict) -> ExposureFit:
@@ -133,7 +181,10 @@ class ExposureFit:
                    tuple(str(s) for s in data.get("unconstrained", ())),
                    float(data.get("range_effect", 1.0)), bool(data.get("range_constrained")),
                    float(data.get("range_power", 0.0)), free,
-                   None if data.get("frame_power") is None else float(data["frame_power"]))
+                   None if data.get("frame_power") is None else float(data["frame_power"]),
+                   float("inf") if "range_power_error" in data
+                   and data["range_power_error"] is None
+                   else float(data.get("range_power_error", 0.0)))
 
 
 def _normalised(stems, values) -> dict[str, float]:
@@ -216,8 +267,9 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
         be uncorrelated over the images with the frames' mean of each range term, which
         gives all range-related brightness to the lighting, where the range modes model
         it (freeing it doubled the paper's mode's inconsistency on the simulator's Eq. 7
-        preset, 0.036 -> 0.068). The free fit's fall-off is reported (``range_power``);
-        the free gains are kept only where it is below ``STROBE_POWER``.
+        preset, 0.036 -> 0.068). The free fit's fall-off is reported (``range_power``,
+        with its standard error); the free gains are kept unless it shows strobes
+        (:attr:`ExposureFit.lighting_evidence`).
         The first range term must be the log range.
     lighting_terms : tuple of int
         Covariates used only in the constrained fit (e.g. the asymmetric part of a
@@ -281,10 +333,14 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
     shared = extra[usable]
     shared = shared - shared.mean(axis=0)  # centred: the constant belongs to the points
     plain = [k for k in range(shared.shape[1]) if k not in lighting_terms]
-    solution, residual = _solve(target, p_col, i_col, n_p, n_i, shared[:, plain], (),
-                                iterations, huber)
-    effect, power = _range_effect(shared[:, plain], solution[n_p + n_i:],
-                                  tuple(plain.index(k) for k in range_terms))
+    solution, residual, weights, slopes = _solve(target, p_col, i_col, n_p, n_i,
+                                                 shared[:, plain], (), iterations, huber)
+    plain_range = tuple(plain.index(k) for k in range_terms)
+    effect, power = _range_effect(shared[:, plain], solution[n_p + n_i:], plain_range)
+    slope, power_error = _power_error(shared[:, plain], solution[n_p + n_i:], residual,
+                                      weights, slopes, p_col, i_col, n_p, n_i, plain_range)
+    if slope < 0:  # brightness rises with range: no lighting from the camera does that
+        power = -power
 
     def gains_of(solution: np.ndarray) -> dict[str, float]:
         log_gain = solution[n_p:n_p + n_i] - solution[n_p:n_p + n_i].mean()
@@ -298,15 +354,17 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
                                i_col, n_i)
     constrained = bool(range_terms)
     if constrained:
-        solution, residual = _solve(target, p_col, i_col, n_p, n_i, shared, range_terms,
-                                    iterations, huber)
+        solution, residual, _, _ = _solve(target, p_col, i_col, n_p, n_i, shared,
+                                          range_terms, iterations, huber)
     scale = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
     # Free gains only where the lighting does not follow range (no strobes): with strobes
     # they take the altitude's lighting for exposure (on the simulator they made the
     # exposure-only result less consistent than the raw images).
     fit = ExposureFit(gains_of(solution), "correspondences", len(target), scale, loose,
-                      float(np.exp(effect)), constrained, float(power),
-                      free if constrained and power < STROBE_POWER else {}, frame_power)
+                      float(np.exp(effect)), constrained, float(power), {}, frame_power,
+                      power_error)
+    if constrained and fit.lighting_evidence != "strobes":
+        fit = replace(fit, free_gains=free)
     if fit.held_by_camera:
         # The camera held each frame's level, so the frames' brightness change with
         # altitude is exposure, not lighting: the free gains are the exposure (on the
@@ -350,14 +408,73 @@ def _range_effect(shared: np.ndarray, coefficients: np.ndarray, terms: tuple[int
     return effect, effect / max(float(far - near), 1e-6)
 
 
+def _power_error(shared: np.ndarray, coefficients: np.ndarray, residual: np.ndarray,
+                 weights: np.ndarray, slopes: np.ndarray, p_col: np.ndarray,
+                 i_col: np.ndarray, n_p: int, n_i: int, terms: tuple[int, ...]
+                 ) -> tuple[float, float]:
+    """The fall-off as a slope and its standard error, clustered by image.
+
+    The slope is ``p`` of ``d**-p`` as the range terms' predicted log brightness regressed
+    on log range (about ``range_power``, with a sign: negative when brightness rises with
+    range). Its error is the sandwich (cluster-robust, one cluster per image) error of the
+    shared coefficients once the point and image effects are partialled out (the
+    Frisch-Waugh-Lovell theorem), with the CR1 small-sample factors, carried to the slope.
+    For the robust loss it is the M-estimator's sandwich: ``psi'`` (``slopes``, negative
+    ones taken as 0) in the bread and the partialling, ``psi = weights * residual`` in the
+    meat (on synthetic tracks with errors shared by frames, the error then matches the
+    spread of the estimate over repeated surveys; without the ``psi'`` it was half of it).
+
+    Range and the distance from the image centre are nearly collinear in a survey seen
+    from one direction through a wide lens, so the split between the lighting's fall-off
+    and vignetting can be ill-determined; this says how much.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.linalg import lsqr
+
+    if not terms or n_i < 3:
+        return 0.0, float("inf")
+    m, n_k = shared.shape
+    slopes = np.clip(slopes, 0.0, None)
+    root = np.sqrt(slopes)
+    rows = np.concatenate([np.arange(m), np.arange(m), np.full(n_i, m)])
+    cols = np.concatenate([p_col, n_p + i_col, n_p + np.arange(n_i)])
+    design = coo_matrix((np.concatenate([root, root, np.full(n_i, np.sqrt(m))]),
+                         (rows, cols)), shape=(m + 1, n_p + n_i)).tocsr()
+    partial = np.empty_like(shared)
+    for k in range(n_k):
+        effects = lsqr(design, np.concatenate([root * shared[:, k], [0.0]]), atol=1e-10,
+                       btol=1e-10, iter_lim=20 * (n_p + n_i))[0]
+        partial[:, k] = shared[:, k] - effects[p_col] - effects[n_p + i_col]
+    bread = (partial * slopes[:, None]).T @ partial
+    scores = np.zeros((n_i, n_k))
+    np.add.at(scores, i_col, partial * (weights * residual)[:, None])
+    try:
+        inverse = np.linalg.inv(bread)
+    except np.linalg.LinAlgError:
+        return 0.0, float("inf")
+    # CR1 small-sample factors: the clusters', and the residuals' degrees of freedom, of
+    # which the point effects take a large share (a point seen 3 times leaves 2)
+    kept = float(np.count_nonzero(slopes > 0))
+    dof = kept - n_p - n_i - n_k + 1
+    if dof < 1:
+        return 0.0, float("inf")
+    covariance = (inverse @ (scores.T @ scores) @ inverse
+                  * n_i / (n_i - 1) * (kept - 1) / dof)
+    log_d = shared[:, terms[0]] - shared[:, terms[0]].mean()
+    gradient = np.zeros(n_k)
+    gradient[list(terms)] = -(shared[:, list(terms)].T @ log_d) / max(log_d @ log_d, 1e-12)
+    slope = float(gradient @ coefficients)
+    return slope, float(np.sqrt(max(gradient @ covariance @ gradient, 0.0)))
+
+
 def _solve(target: np.ndarray, p_col: np.ndarray, i_col: np.ndarray, n_p: int, n_i: int,
            shared: np.ndarray, frame_terms: tuple[int, ...], iterations: int, huber: float
-           ) -> tuple[np.ndarray, np.ndarray]:
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Robust sparse least squares of ``target = R[p] + g[i] + shared @ coef``.
 
     Constraint rows after the observations: the gauge (log gains sum to 0), then one per
     frame term (log gains orthogonal over the images to the frames' mean of that term).
-    Returns the solution ``[R, g, coef]`` and the residuals.
+    Returns the solution ``[R, g, coef]``, the residuals and the weights of the last solve.
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.linalg import lsqr
@@ -381,6 +498,7 @@ def _solve(target: np.ndarray, p_col: np.ndarray, i_col: np.ndarray, n_p: int, n
     weights = np.ones(m)
     solution = np.zeros(n_p + n_i + n_k)
     residual = target
+    rule = "squares"
     for round_ in range(max(1, iterations)):
         w = np.sqrt(weights)
         data = np.concatenate([w, w, (shared * w[:, None]).ravel(), constraint_data])
@@ -390,12 +508,23 @@ def _solve(target: np.ndarray, p_col: np.ndarray, i_col: np.ndarray, n_p: int, n
                         x0=solution)[0]
         residual = (target - solution[p_col] - solution[n_p + i_col]
                     - shared @ solution[n_p + n_i:])
-        size = np.abs(residual)
-        if round_ == 0:
-            weights = np.where(size <= huber, 1.0, huber / np.maximum(size, 1e-12))
-        else:
+        if round_ < iterations - 1:
             # Then Tukey's biweight at 4.685 robust sigmas: a Huber loss still lets glints
             # and fish pull every gain along a chain of frames; a redescending one does not.
-            scale = max(1.4826 * float(np.median(size)), 1e-4)
-            weights = np.clip(1.0 - (size / (4.685 * scale)) ** 2, 0.0, None) ** 2
-    return solution, residual
+            rule = "huber" if round_ == 0 else "tukey"
+            weights = _robust_weights(residual, rule, huber)[0]
+    return (solution, residual, *_robust_weights(residual, rule, huber))
+
+
+def _robust_weights(residual: np.ndarray, rule: str, huber: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The loss's weight ``psi(e) / e`` and slope ``psi'(e)`` at each residual."""
+    size = np.abs(residual)
+    if rule == "squares":
+        return np.ones_like(size), np.ones_like(size)
+    if rule == "huber":
+        inside = size <= huber
+        return np.where(inside, 1.0, huber / np.maximum(size, 1e-12)), inside.astype(float)
+    scale = max(1.4826 * float(np.median(size)), 1e-4)
+    u2 = np.minimum((size / (4.685 * scale)) ** 2, 1.0)
+    return (1.0 - u2) ** 2, (1.0 - u2) * (1.0 - 5.0 * u2)

@@ -449,7 +449,7 @@ def _validate_header(header: dict, limit: float) -> None:
         _field(header, "exposure.source", _TEXT)
         _map_of(header, "exposure.gains", _POSITIVE_NUMBER)
         _map_of(header, "exposure.free_gains", _POSITIVE_NUMBER)
-        for key in ("residual", "range_power", "range_effect"):
+        for key in ("residual", "range_power", "range_effect", "range_power_error"):
             _field(header, f"exposure.{key}", _NUMBER)
     if _field(header, "selection", _OBJECT):
         _validate_selection(header)
@@ -591,7 +591,9 @@ def model_summary(params: CorrectionParams) -> dict:
     if params.multiview is not None:
         summary["multiview"] = params.multiview.summary()
     if params.exposure is not None:
-        summary["exposure"] = {**params.exposure.to_dict(), "spread": params.exposure.spread}
+        summary["exposure"] = {**params.exposure.to_dict(), "spread": params.exposure.spread,
+                               "fall_off": params.exposure.fall_off,
+                               "lighting_evidence": params.exposure.lighting_evidence}
     if params.selection:
         summary["selection"] = params.selection
     return summary

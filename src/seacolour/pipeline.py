@@ -48,7 +48,7 @@ from seacolour.correspondence import (
     track_inconsistency,
 )
 from seacolour.errors import SeacolourError
-from seacolour.exposure import STROBE_POWER, ExposureFit, exposure_from_values, fit_exposure
+from seacolour.exposure import ExposureFit, exposure_from_values, fit_exposure
 from seacolour.fit import check_target, fit_attenuation
 from seacolour.guard import OutputPathError, check_output, check_output_folder, output_lock
 from seacolour.journal import Journal, file_digest, fingerprint
@@ -542,8 +542,10 @@ def _fit_locked(found, path, *, mode, target_mean, target_std, bins, grid, sampl
         # The exposure fit measured how brightness falls with range: shallower than any
         # camera-mounted strobe gives, there are no strobes to fit (on a real sunlit set the
         # strobe term then took the sunlight's pattern as a bright polygon of the mesh).
+        # When the fall-off cannot tell (too little range variation), strobes are not shown
+        # and are not fitted either: the simpler model, said so in the assumptions.
         no_strobes = (lighting == "auto" and rig is None and gains is not None
-                      and gains.range_constrained and gains.range_power < STROBE_POWER)
+                      and gains.lighting_evidence in ("none", "unclear"))
         try:
             multiview = fit_multiview(Observations.concat(gathered.observations),
                                       stats.height, stats.width, rig=rig,
@@ -552,9 +554,8 @@ def _fit_locked(found, path, *, mode, target_mean, target_std, bins, grid, sampl
             if no_strobes:
                 multiview = dataclasses.replace(multiview, notes={
                     **multiview.notes, "lighting": (
-                        f"auto: sun only, brightness falls with range as "
-                        f"d^-{gains.range_power:.1f} (camera-mounted strobes give d^-2 or "
-                        "steeper)")})
+                        f"auto: sun only, brightness falls with range as {gains.fall_off} "
+                        "(camera-mounted strobes give d^-2 or steeper)")})
         except ValueError as exc:
             if mode != "auto":
                 raise SurveyError(f"{found.root}: {exc}") from None
@@ -666,9 +667,9 @@ def _exposure(found: Survey, tracks: Tracks | None, source: str,
     if fitted.source == "none":
         return None
     log.info("exposure from %d correspondences: brightest/darkest frame %.2fx (%.2fx for "
-             "exposure only); brightness falls with range as d^-%.1f", fitted.observations,
+             "exposure only); brightness falls with range as %s", fitted.observations,
              fitted.spread, ExposureFit(fitted.free_gains or fitted.gains).spread,
-             fitted.range_power)
+             fitted.fall_off)
     return fitted
 
 
@@ -740,16 +741,21 @@ def _assumptions(stats: SurveyStats, exposure: ExposureFit | None, mode: str) ->
                 out.append(f"little range variation: 98% of the range samples lie between "
                            f"{lo:.2f} and {hi:.2f} (Eq. 21 cannot separate attenuation from "
                            "reflectance without it)")
-    if exposure is not None and exposure.source == "correspondences" \
-            and exposure.range_constrained and exposure.range_power < STROBE_POWER \
-            and mode in ("auto", "multiview"):
-        out.append(f"brightness falls with range only as d^-{exposure.range_power:.1f} "
+    evidence = exposure.lighting_evidence if exposure is not None \
+        and exposure.source == "correspondences" and mode in ("auto", "multiview") else ""
+    if evidence == "none":
+        out.append(f"brightness falls with range only as {exposure.fall_off} "
                    "(camera-mounted strobes give d^-2 or steeper): no strobes? multiview then "
                    "fits sunlight only (--lighting auto)")
+    elif evidence == "unclear":
+        out.append(f"brightness falls with range as {exposure.fall_off}, which cannot tell "
+                   "camera-mounted strobes (d^-2 or steeper) from sunlight (range varies too "
+                   "little apart from the angle off the lens axis?): multiview then fits "
+                   "sunlight only (--lighting strobes or both for a strobe-lit survey)")
     if exposure is not None and exposure.held_by_camera:
         out.append(f"the frames' brightness falls with their range only as "
                    f"d^-{exposure.frame_power:.1f}, where the same points seen from different "
-                   f"ranges fall as d^-{exposure.range_power:.1f}: unrecorded auto-exposure? "
+                   f"ranges fall as {exposure.fall_off}: unrecorded auto-exposure? "
                    "each frame's gain takes its whole change of brightness with altitude, "
                    "which the images cannot tell from the water's attenuation (record the "
                    "exposure in EXIF, or fix it, for the range modes' sake)")
