@@ -172,6 +172,7 @@ def test_compare_regions_counts_the_regions_where_a_set_is_lower():
         compare_regions(vertices[:, :2], {"a": a}, [2])
 
 
+@pytest.mark.slow  # with its fixture (consistency maps of a 24-image survey): about 4 s of CPU
 def test_truth_albedo_is_far_more_consistent_than_raw(sim_consistency):
     result, _ = sim_consistency
     albedo, raw = result.sets["albedo"].summary, result.sets["raw"].summary
@@ -184,6 +185,7 @@ def test_truth_albedo_is_far_more_consistent_than_raw(sim_consistency):
     assert albedo["vertices_min_views"] == raw["vertices_min_views"] > 1000
 
 
+@pytest.mark.slow  # shares that fixture: alone, as slow
 def test_outputs_read_back(sim_consistency, sim_survey):
     import cv2
     import trimesh

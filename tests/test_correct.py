@@ -330,7 +330,7 @@ def test_a_hole_in_the_range_map_leaves_no_step():
 def test_a_misplaced_silhouette_leaves_no_halo(monkeypatch):
     # A boulder top at 2.2 m on a seabed at 3.2 m; the range map's silhouette (an imperfect
     # mesh) sits 2 px off the image's, so two columns of seabed get the boulder's range.
-    import seacolour.correct as correct_module
+    import seacolour.modes as modes_module  # where mode attenuation fills the ranges
 
     h, w = 48, 64
     images, ranges = make_survey(n_images=300, h=h, w=w, seed=24, vignetting=0.05)
@@ -344,7 +344,7 @@ def test_a_misplaced_silhouette_leaves_no_halo(monkeypatch):
     misplaced = np.where(uu < 32, 2.2, 3.2).astype(np.float32)
     ideal = correct_image(image, true, params).astype(np.float64)
     masked = correct_image(image, misplaced, params).astype(np.float64)
-    monkeypatch.setattr(correct_module, "fill_ranges", lambda r: r)  # ranges as they are
+    monkeypatch.setattr(modes_module, "fill_ranges", lambda r: r)  # ranges as they are
     unmasked = correct_image(image, misplaced, params).astype(np.float64)
     band = slice(26, 36)
     err_masked = np.abs(masked[:, band] - ideal[:, band]).mean()

@@ -12,6 +12,7 @@ from seacolour.pipeline import correct_survey, fit_survey
 from seacolour.survey import discover_survey, read_image, read_range, write_range
 
 
+@pytest.mark.slow  # two fits and corrections of a 24-image survey each: about 3 s of CPU
 @pytest.mark.parametrize("k", [4.7, 0.05])
 def test_ranges_in_model_units_give_the_same_images(sim_survey_eq7, tmp_path, k):
     """All ranges x k (an SfM model's unit): through fit_survey, the same corrected images.

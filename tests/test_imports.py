@@ -21,17 +21,20 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import pytest
+
 import seacolour
 
 PACKAGE = Path(seacolour.__file__).resolve().parent
 
 # The counts on 2026-12-17, before the refactoring of issue #15 began (import statements, not
 # names: ``from x import a, b`` counts once). They may only go down; the goal is zero.
-FUNCTION_LEVEL_IMPORTS = 116
-CROSS_STAGE_PRIVATE_IMPORTS = 4
-# Cycles that only function-level imports keep from failing: correspondence <-> evaluate,
-# pipeline <-> report, survey.encoding <-> survey.io.
-HIDDEN_IMPORT_CYCLES = 3
+FUNCTION_LEVEL_IMPORTS = 0
+CROSS_STAGE_PRIVATE_IMPORTS = 0
+# Cycles that only function-level imports keep from failing: none left (pipeline <-> report
+# went with seacolour.layout; correspondence <-> evaluate, survey.encoding <-> survey.io with
+# the moves of #15).
+HIDDEN_IMPORT_CYCLES = 0
 
 # ``python -m seacolour`` runs the CLI when imported: it is not a library module.
 NOT_IMPORTABLE = {"seacolour.__main__"}
@@ -287,6 +290,7 @@ sys.exit(1 if failed else 0)
 """
 
 
+@pytest.mark.slow  # every module imported in a fresh state: about 9 s of CPU
 def test_every_module_imports_on_its_own():
     names = sorted(set(module_files()) - NOT_IMPORTABLE)
     assert "seacolour.pipeline" in names and "seacolour.sfm.mesh" in names

@@ -97,24 +97,37 @@ _EXPORTS: dict[str, str] = {
     "draw_exposure": "seacolour.plots",
     "sample_pixels": "seacolour.plots",
     "make_plots": "seacolour.plots",
+    # modes, options, folder layouts
+    "CorrectionMode": "seacolour.modes",
+    "register_mode": "seacolour.modes",
+    "get_mode": "seacolour.modes",
+    "FitOptions": "seacolour.options",
+    "ExecOptions": "seacolour.options",
+    "SurveyLayout": "seacolour.layout",
+    "RunLayout": "seacolour.layout",
     # errors
     "SeacolourError": "seacolour.errors",
 }
 
 #: Submodules reachable as attributes without importing them first (``seacolour.plots``).
 _SUBMODULES = frozenset({
-    "cli", "consistency", "correct", "correspondence", "errors", "evaluate", "exposure",
-    "fit", "guard", "journal", "model", "multiview", "pipeline", "plots", "progress",
-    "rangemap", "ranges", "report", "scheduler", "selection", "sfm", "simulate", "stats",
+    "checks", "cli", "consistency", "correct", "correspondence", "errors", "evaluate",
+    "exposure", "fit", "geometry", "guard", "journal", "layout", "model", "modes",
+    "multiview", "options", "pipeline", "plots", "pointstats", "progress", "rangemap",
+    "ranges", "report", "scheduler", "selection", "sfm", "simulate", "stages", "stats",
     "survey", "texture",
 })
 
 __all__ = [
     "AttenuationFit",
     "CorrectResult",
+    "CorrectionMode",
     "CorrectionParams",
+    "ExecOptions",
     "ExposureFit",
+    "FitOptions",
     "ImageOptions",
+    "RunLayout",
     "RunResult",
     "SeacolourError",
     "SimulationParams",
@@ -122,6 +135,7 @@ __all__ = [
     "Survey",
     "SurveyError",
     "SurveyItem",
+    "SurveyLayout",
     "SurveyStats",
     "__version__",
     "accumulate",
@@ -142,6 +156,7 @@ __all__ = [
     "fit_exposure",
     "fit_multiview",
     "fit_survey",
+    "get_mode",
     "grey_world",
     "inconsistency_index",
     "load_item",
@@ -153,6 +168,7 @@ __all__ = [
     "read_image",
     "read_range",
     "read_rig",
+    "register_mode",
     "run_sfm",
     "run_survey",
     "sample_pixels",
@@ -191,8 +207,11 @@ if TYPE_CHECKING:  # what the lazy table resolves to, spelled out for type check
     from seacolour.evaluate import evaluate_survey, inconsistency_index
     from seacolour.exposure import ExposureFit, fit_exposure
     from seacolour.fit import AttenuationFit, fit_attenuation, grey_world, pixel_grey_world
+    from seacolour.layout import RunLayout, SurveyLayout
     from seacolour.model import load_model, model_summary, save_model
+    from seacolour.modes import CorrectionMode, get_mode, register_mode
     from seacolour.multiview import fit_multiview, read_rig
+    from seacolour.options import ExecOptions, FitOptions
     from seacolour.pipeline import (
         CorrectResult,
         RunResult,

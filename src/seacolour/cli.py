@@ -23,13 +23,37 @@ import warnings
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar, get_args
 
 import typer
 
-from seacolour import __version__
-from seacolour.errors import SeacolourError
+from seacolour import __version__, pipeline
+from seacolour.consistency import consistency_survey, later_pairs
+from seacolour.errors import SeacolourError, is_input_error
+from seacolour.evaluate import evaluate_survey
+from seacolour.guard import check_output
+from seacolour.layout import SurveyLayout
+from seacolour.model import load_model, model_summary
+from seacolour.modes import FitModeName
 from seacolour.multiview import LIGHTINGS
+from seacolour.options import (
+    DEFAULT_BINS,
+    DEFAULT_GRID,
+    DEFAULT_SAMPLE,
+    EXPOSURE_SOURCES,
+    ExecOptions,
+    FitOptions,
+)
+from seacolour.progress import track
+from seacolour.ranges import compute_ranges
+from seacolour.report import write_report
+from seacolour.sfm import meshing
+from seacolour.sfm.mesh import read_mesh
+from seacolour.sfm.reconstruct import run_sfm
+from seacolour.simulate import simulate_survey
+from seacolour.survey import ImageOptions, discover_survey, load_item
+from seacolour.survey.io import write_bytes_atomic
+from seacolour.texture import texture_model
 
 log = logging.getLogger("seacolour")
 
@@ -43,12 +67,11 @@ app = typer.Typer(
 
 F = TypeVar("F", bound=Callable[..., Any])
 
-# The fixed sets of strings the choice flags take, spelled here so that the CLI does not
-# import the library to build --help; tests/test_hostile_cli.py checks them against the
-# library's constants. As a Literal (or an Enum), a bad value is a usage error (exit code 2)
-# and --help lists the choices.
-FIT_MODES = ("auto", "none", "greyworld", "pixel", "attenuation", "multiview")
-EXPOSURE_SOURCES = ("auto", "exif", "tracks", "off")
+# The fixed sets of strings the choice flags take; tests/test_hostile_cli.py checks them
+# against the library's constants. As a Literal (or an Enum), a bad value is a usage error (exit
+# code 2) and --help lists the choices. The modes are the registry's built-in ones (its
+# Literal type), the fit's choices and defaults those of its options (seacolour.options).
+FIT_MODES = get_args(FitModeName)
 OUTPUT_FORMATS = ("auto", "png16", "tif16", "jpg8")
 OUTPUT_ENCODINGS = ("auto", "linear", "srgb")
 BAYER_PATTERNS = ("RGGB", "BGGR", "GRBG", "GBRG")
@@ -115,7 +138,6 @@ def handle_errors(func: F) -> F:
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from seacolour.errors import is_input_error
 
         try:
             with warnings.catch_warnings():  # restores showwarning (and the filters) after
@@ -277,7 +299,6 @@ MaxPixels = Annotated[float | None, typer.Option(
 
 def image_options(bit_depth: int | None, bayer: str | None, srgb: bool | None,
                   max_pixels: float | None = None):
-    from seacolour.survey import ImageOptions
 
     limit = {} if max_pixels is None else {"max_pixels": max_pixels}
     return ImageOptions(bit_depth=bit_depth, bayer=bayer, srgb=srgb, **limit)
@@ -311,7 +332,6 @@ def simulate(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing OUT.")] = False,
 ) -> None:
     """Simulate a physically based AUV survey with ground truth in OUT-truth/."""
-    from seacolour.simulate import simulate_survey
 
     with progress_bar("simulate") as bar:
         result = simulate_survey(out, preset=preset, n_images=n_images, size=_parse_size(size),
@@ -408,11 +428,8 @@ def evaluate(
     max_pixels: MaxPixels = None,
 ) -> None:
     """Cross-view inconsistency index (and albedo R² with --truth) of an image set."""
-    from seacolour.evaluate import evaluate_survey
-    from seacolour.survey.io import write_bytes_atomic
 
     if json_out is not None:
-        from seacolour.guard import check_output
 
         # never over sfm/images.txt, an image or the mesh (--overwrite or not)
         check_output(json_out, survey, inputs=[images, truth], what="metrics")
@@ -438,9 +455,6 @@ def check(
 ) -> None:
     """Validate a survey folder against the contract, reading every image and range map
     and the mesh."""
-    from seacolour.progress import track
-    from seacolour.sfm.mesh import read_mesh
-    from seacolour.survey import discover_survey, load_item
 
     found = discover_survey(survey)
     options = image_options(bit_depth, bayer, srgb, max_pixels)
@@ -520,15 +534,14 @@ def ranges(
     overwrite: Overwrite = False,
 ) -> None:
     """Range maps (Euclidean, per pixel of the images as stored) from an SfM model."""
-    from seacolour.ranges import compute_ranges
 
     if build_mesh == "auto":
-        from seacolour.sfm.meshing import model_geometry
 
         if metashape is not None:
             raise SeacolourError("--build-mesh auto needs a COLMAP model with points, not "
                                  "--metashape")
-        geometry = model_geometry(sfm if sfm is not None else survey / "sfm")
+        geometry = meshing.model_geometry(sfm if sfm is not None
+                                          else SurveyLayout.of(survey).sfm)
         log.info("%s", geometry.message)
         build_mesh = "heightfield" if geometry.method == "heightfield" else None
         if build_mesh is None:
@@ -537,11 +550,10 @@ def ranges(
                                      "drop --method mesh or pass --build-mesh heightfield")
             method = "points"
     if build_mesh is not None:
-        from seacolour.sfm.meshing import build_mesh as mesh_points
 
         with progress_bar("mesh") as bar:
-            made = mesh_points(survey, sfm=sfm, method=build_mesh, out=mesh,
-                               overwrite=overwrite, progress=bar)
+            made = meshing.build_mesh(survey, sfm=sfm, method=build_mesh, out=mesh,
+                                      overwrite=overwrite, progress=bar)
         mesh = made.path
     with progress_bar("ranges") as bar:
         result = compute_ranges(survey, sfm=sfm, mesh=mesh, metashape=metashape,
@@ -594,8 +606,6 @@ def sfm_command(
     max_pixels: MaxPixels = None,
 ) -> None:
     """Structure from motion with COLMAP (pycolmap) on images/, then range maps."""
-    from seacolour.ranges import compute_ranges
-    from seacolour.sfm.reconstruct import run_sfm
 
     known = intrinsics
     if intrinsics is not None and not Path(intrinsics).is_dir():
@@ -702,9 +712,9 @@ def fit(
                                              "SURVEY/seacolour/model.npz).")] = None,
     target_mean: TargetMean = None,
     target_std: TargetStd = None,
-    bins: Bins = 32,
-    grid: Grid = 4,
-    sample: Sample = 200,
+    bins: Bins = DEFAULT_BINS,
+    grid: Grid = DEFAULT_GRID,
+    sample: Sample = DEFAULT_SAMPLE,
     seed: Annotated[int, typer.Option(help="Seed of the image subsample.")] = 0,
     scheduler: SchedulerOpt = "local",
     workers: Workers = None,
@@ -717,15 +727,16 @@ def fit(
     exposure: ExposureOpt = "auto",
 ) -> None:
     """Fit the survey's correction model: one streaming statistics pass, then the fit."""
-    from seacolour.pipeline import fit_survey
 
+    fitting = FitOptions(target_mean=target_mean, target_std=target_std, bins=bins, grid=grid,
+                         sample=sample or None, seed=seed, robust=robust, exposure=exposure,
+                         reject_outliers=reject_outliers, lighting=lighting.value, rig=rig)
+    image = image_options(bit_depth, bayer, srgb, max_pixels)
     with progress_bar("fit") as bar:
-        path = fit_survey(survey, mode=mode, out=out, target_mean=target_mean,
-                          target_std=target_std, bins=bins, grid=grid, sample=sample or None,
-                          seed=seed, options=image_options(bit_depth, bayer, srgb, max_pixels),
-                          scheduler=scheduler, workers=workers, strict=strict, rig=rig,
-                          robust=robust, exposure=exposure, overwrite=overwrite,
-                          progress=bar, reject_outliers=reject_outliers, lighting=lighting.value)
+        execution = ExecOptions(scheduler=scheduler, workers=workers, strict=strict,
+                                image=image, progress=bar)
+        path = pipeline.fit_survey(survey, mode=mode, out=out, overwrite=overwrite,
+                                   **fitting.keywords(), **execution.keywords())
     log.info("model written to %s (inspect it with `seacolour inspect %s`)", path, path)
 
 
@@ -751,14 +762,14 @@ def correct(
     Rerun with the same arguments after an interruption, it keeps the images already
     written and makes the rest.
     """
-    from seacolour.pipeline import correct_survey
 
+    image = image_options(bit_depth, bayer, srgb, max_pixels)
     with progress_bar("correct") as bar:
-        result = correct_survey(survey, model, out, fmt=fmt, output_encoding=output_encoding,
-                                overwrite=overwrite,
-                                options=image_options(bit_depth, bayer, srgb, max_pixels),
-                                scheduler=scheduler, workers=workers, strict=strict,
-                                progress=bar)
+        execution = ExecOptions(scheduler=scheduler, workers=workers, strict=strict,
+                                image=image, progress=bar)
+        result = pipeline.correct_survey(survey, model, out, fmt=fmt,
+                                         output_encoding=output_encoding,
+                                         overwrite=overwrite, **execution.keywords())
     log.info("%d corrected images in %s%s", len(result.written), out,
              f" ({len(result.skipped)} unreadable images skipped)" if result.skipped else "")
 
@@ -785,9 +796,9 @@ def run(
     output_encoding: OutputEncoding = "auto",
     target_mean: TargetMean = None,
     target_std: TargetStd = None,
-    bins: Bins = 32,
-    grid: Grid = 4,
-    sample: Sample = 200,
+    bins: Bins = DEFAULT_BINS,
+    grid: Grid = DEFAULT_GRID,
+    sample: Sample = DEFAULT_SAMPLE,
     seed: Annotated[int, typer.Option(help="Seed of the image and point subsamples.")] = 0,
     scheduler: SchedulerOpt = "local",
     workers: Workers = None,
@@ -805,18 +816,21 @@ def run(
     an interruption (Ctrl-C, a kill), it keeps the stages finished (and the corrected
     images written) and does the rest.
     """
-    from seacolour.pipeline import run_survey
 
+    fitting = FitOptions(target_mean=target_mean, target_std=target_std, bins=bins, grid=grid,
+                         sample=sample or None, seed=seed, robust=robust, exposure=exposure,
+                         reject_outliers=reject_outliers, lighting=lighting.value, rig=rig)
+    image = image_options(bit_depth, bayer, srgb, max_pixels)
     with staged_progress() as stage:
-        result = run_survey(survey, out, mode=mode, compare=compare, fmt=fmt,
-                            output_encoding=output_encoding, exposure=exposure,
-                            target_mean=target_mean, target_std=target_std, bins=bins,
-                            grid=grid, sample=sample or None, seed=seed, truth=truth,
-                            report=make_report, command=shlex.join(["seacolour", *sys.argv[1:]]),
-                            options=image_options(bit_depth, bayer, srgb, max_pixels),
-                            scheduler=scheduler, workers=workers, strict=strict, rig=rig,
-                            robust=robust, overwrite=overwrite, progress=stage,
-                            reject_outliers=reject_outliers, lighting=lighting.value)
+        # run's progress: a stage name -> that stage's callback
+        execution = ExecOptions(scheduler=scheduler, workers=workers, strict=strict,
+                                image=image, progress=stage)
+        result = pipeline.run_survey(survey, out, mode=mode, compare=compare, fmt=fmt,
+                                     output_encoding=output_encoding, truth=truth,
+                                     report=make_report,
+                                     command=shlex.join(["seacolour", *sys.argv[1:]]),
+                                     overwrite=overwrite, **fitting.keywords(),
+                                     **execution.keywords())
     if result.metrics:
         _print_metrics(result.metrics)
     typer.echo(f"corrected images: {result.images}")
@@ -851,7 +865,6 @@ def texture(
     max_pixels: MaxPixels = None,
 ) -> None:
     """Project an image set onto the survey mesh: a colour-consistent textured model."""
-    from seacolour.texture import texture_model
 
     with progress_bar("texture") as bar:
         result = texture_model(survey, images, out, mesh=mesh, max_views=max_views,
@@ -887,7 +900,6 @@ def consistency(
     survey, by the variance and by the relative variance (its share of the
     region's texture variance): the fraction of regions where each is lower.
     """
-    from seacolour.consistency import consistency_survey
 
     sets = _image_sets(images)
     with progress_bar("consistency") as bar:
@@ -924,7 +936,6 @@ def _print_regions(regions: list[dict], names: list[str]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from seacolour.consistency import later_pairs
 
     pairs = later_pairs(names)
     if not pairs:
@@ -962,7 +973,6 @@ def report(
     max_pixels: MaxPixels = None,
 ) -> None:
     """One static HTML page (works from file://, no server): metrics, plots, 3D view."""
-    from seacolour.report import write_report
 
     index = write_report(run_dir, out, survey=survey, overwrite=overwrite,
                          options=image_options(bit_depth, bayer, srgb, max_pixels))
@@ -977,7 +987,6 @@ def inspect(
                         ] = False,
 ) -> None:
     """A readable summary of a model: mode, target, sizes, samples, fallbacks, parameters."""
-    from seacolour.model import load_model, model_summary
 
     summary = model_summary(load_model(model))
     if json_out:

@@ -8,9 +8,9 @@ everywhere, in particular where the vehicle changed altitude.
 
 Here the regions are the **mesh vertices** (simpler than faces, and on a survey mesh about as
 dense): per image set, every image is streamed once and sampled at the vertices it sees, with
-exactly the sampling of :mod:`seacolour.evaluate` (:func:`~seacolour.evaluate.visible_points`'
-2% range agreement via :class:`seacolour.texture.ViewCuller`, bilinear samples, per-point sums
-in a :class:`~seacolour.evaluate.PointStats`). Per vertex:
+exactly the sampling of :mod:`seacolour.evaluate` (:func:`~seacolour.geometry.visible_points`'
+2% range agreement via :class:`seacolour.geometry.ViewCuller`, bilinear samples, per-point sums
+in a :class:`~seacolour.pointstats.PointStats`). Per vertex:
 
 ``variance``
     The unbiased (``ddof=1``) variance across the views that saw the vertex, per channel,
@@ -70,19 +70,23 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.checks import check_new_file
 from seacolour.errors import SeacolourError
-from seacolour.evaluate import RANGE_TOLERANCE, PointStats, sample_bilinear
-from seacolour.guard import check_output_folder, check_outputs, output_lock
-from seacolour.progress import Progress
-from seacolour.sfm.model import View
-from seacolour.survey.io import ImageOptions, SurveyError, write_bytes_atomic
-from seacolour.texture import (
+from seacolour.evaluate import evaluate_survey
+from seacolour.geometry import (
+    RANGE_TOLERANCE,
     ImageLoader,
-    SurveyImages,
     ViewCuller,
-    check_new_files,
+    sample_bilinear,
     visible_samples,
 )
+from seacolour.guard import check_output_folder, check_outputs, output_lock
+from seacolour.pointstats import PointStats
+from seacolour.progress import Progress
+from seacolour.sfm.mesh import read_mesh
+from seacolour.sfm.model import View
+from seacolour.survey.images import SurveyImages
+from seacolour.survey.io import ImageOptions, SurveyError, write_bytes_atomic
 
 DEFAULT_MIN_VIEWS = 3
 DEFAULT_MAP_CELLS = 128
@@ -636,9 +640,6 @@ def consistency_survey(survey: str | os.PathLike,
     ValueError
         Bad arguments, or an output file that exists (without ``overwrite``).
     """
-    from seacolour.evaluate import evaluate_survey
-    from seacolour.sfm.mesh import read_mesh
-
     sets = _check_sets(image_sets)
     _check_min_views(min_views)
     if isinstance(map_cells, bool) or not isinstance(map_cells, (int, np.integer)) \
@@ -648,7 +649,8 @@ def consistency_survey(survey: str | os.PathLike,
     meshes = {name: out_dir / f"{name}.ply" for name in sets}
     outputs = [*meshes.values(), out_dir / MAP_NAME, out_dir / VIEWS_MAP_NAME,
                out_dir / RELATIVE_MAP_NAME, out_dir / REGIONS_NAME, out_dir / JSON_NAME]
-    check_new_files(outputs, overwrite)
+    for path in outputs:
+        check_new_file(path, overwrite)
 
     opened = {}
     for name, folder in sets.items():
@@ -669,7 +671,8 @@ def consistency_survey(survey: str | os.PathLike,
     # One job per output folder; the outputs checked again under the lock (another job
     # may have written them since).
     with output_lock(out_dir, "consistency"):
-        check_new_files(outputs, overwrite)
+        for path in outputs:
+            check_new_file(path, overwrite)
         vertices, faces = read_mesh(mesh_path)
         grid = VertexMap.of(vertices, int(map_cells))
 

@@ -22,7 +22,9 @@ statistics with :func:`correction_params` (or load one with
   of unknown range use the per-pixel transform.
 
 Every mode first divides the image by its exposure factor (``gain``), when the model has
-per-image exposures.
+per-image exposures. What each mode needs and how it is applied is its entry in the mode
+registry (:mod:`seacolour.modes`), where the corrections' kernels are too; this module
+checks the arguments and dispatches.
 """
 
 from __future__ import annotations
@@ -31,29 +33,26 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
+from seacolour.checks import check_positive_int, check_target
 from seacolour.errors import SeacolourError
 from seacolour.exposure import ExposureFit
-from seacolour.fit import (
-    STD_FLOOR,
-    AttenuationFit,
-    check_target,
-    fit_attenuation,
-    natural_target,
-    upsample_fit,
+from seacolour.fit import STD_FLOOR, AttenuationFit, fit_attenuation, natural_target, upsample_fit
+from seacolour.modes import (
+    MODES,
+    PAPER_MODES,
+    SPREAD_RATIO,
+    ModeName,
+    fill_ranges,
+    get_mode,
 )
-from seacolour.multiview import MultiviewFit, correct_multiview
-from seacolour.rangemap import known_ranges, refill_ranges
+from seacolour.multiview import MultiviewFit
 from seacolour.stats import SurveyStats, check_ranges, global_moments, pixel_moments
 
-__all__ = ["MODES", "PAPER_MODES", "CorrectionParams", "correct_image", "correction_params"]
-
-#: Correction modes, simplest first: exposure only, the paper's three, then ours.
-PAPER_MODES = ("greyworld", "pixel", "attenuation")
-MODES = ("none", *PAPER_MODES, "multiview")
-#: Modes whose correction uses the range maps.
-RANGE_MODES = ("attenuation", "multiview")
+# MODES, PAPER_MODES, SPREAD_RATIO and fill_ranges are the registry's (seacolour.modes),
+# named here too as this module's API has always had them.
+__all__ = ["MODES", "PAPER_MODES", "SPREAD_RATIO", "CorrectionParams", "correct_image",
+           "correction_params", "fill_ranges"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,8 +61,9 @@ class CorrectionParams:
 
     Parameters
     ----------
-    mode : {"none", "greyworld", "pixel", "attenuation", "multiview"}
-        Which correction :func:`correct_image` applies.
+    mode : {"none", "greyworld", "pixel", "attenuation", "multiview"} or str
+        Which correction :func:`correct_image` applies: a mode of the registry
+        (:data:`seacolour.modes.MODES`).
     target_mean, target_std : float
         Desired mean ``mu_y`` and standard deviation ``sigma_y`` of every channel.
     height, width : int
@@ -88,6 +88,9 @@ class CorrectionParams:
     natural : bool
         ``target_std`` was not given: each mode keeps the contrast its own corrected images
         have (:meth:`mode_target`), at the level ``target_mean``.
+    mode_params : dict, optional
+        Mode name -> the parameters its registry entry's ``fit`` hook found (JSON-able;
+        :class:`seacolour.modes.CorrectionMode`); empty for the built-in modes.
 
     Attributes
     ----------
@@ -98,7 +101,7 @@ class CorrectionParams:
         ``(height, width, 3)`` uint8 fit outcome of each pixel's own cell (0 = fitted).
     """
 
-    mode: str
+    mode: ModeName | str
     target_mean: float
     target_std: float
     height: int
@@ -114,6 +117,7 @@ class CorrectionParams:
     exposure: ExposureFit | None = None
     selection: dict = field(default_factory=dict)
     natural: bool = False
+    mode_params: dict = field(default_factory=dict)
     a_star: np.ndarray | None = field(init=False, default=None, repr=False)
     b: np.ndarray | None = field(init=False, default=None, repr=False)
     c: np.ndarray | None = field(init=False, default=None, repr=False)
@@ -124,16 +128,12 @@ class CorrectionParams:
         def put(name: str, value: object) -> None:
             object.__setattr__(self, name, value)
 
-        if self.mode not in MODES:
-            raise SeacolourError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        spec = get_mode(self.mode)
         mean, std = check_target(self.target_mean, self.target_std)
         put("target_mean", mean)
         put("target_std", std)
         for name in ("height", "width"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise SeacolourError(f"{name} must be a positive integer, got {value!r}")
-            put(name, int(value))
+            put(name, check_positive_int(name, getattr(self, name)))
         size = (self.height, self.width, 3)
         for name, shape, dtype in (("global_mean", (3,), np.float64),
                                    ("global_std", (3,), np.float64),
@@ -153,7 +153,7 @@ class CorrectionParams:
         if self.exposure is not None and not isinstance(self.exposure, ExposureFit):
             raise SeacolourError(f"exposure must be an ExposureFit, got "
                                  f"{type(self.exposure).__name__}")
-        for name in ("samples", "survey", "selection"):
+        for name in ("samples", "survey", "selection", "mode_params"):
             if not isinstance(getattr(self, name), dict):
                 got = type(getattr(self, name)).__name__
                 raise SeacolourError(f"{name} must be a dict, got {got}")
@@ -164,16 +164,16 @@ class CorrectionParams:
             if (fit.height, fit.width) != (self.height, self.width):
                 raise SeacolourError(f"fit is for {fit.width}x{fit.height} images, parameters for "
                                      f"{self.width}x{self.height}")
-        elif self.mode == "attenuation":
-            raise SeacolourError("mode 'attenuation' needs a fit (AttenuationFit)")
+        elif spec.needs_fit:
+            raise SeacolourError(f"mode {self.mode!r} needs a fit (AttenuationFit)")
         if self.multiview is not None:
             if not isinstance(self.multiview, MultiviewFit):
                 raise SeacolourError(f"multiview must be a MultiviewFit, got "
                                      f"{type(self.multiview).__name__}")
             if (self.multiview.height, self.multiview.width) != (self.height, self.width):
                 raise SeacolourError("multiview fit is for another image size")
-        elif self.mode == "multiview":
-            raise SeacolourError("mode 'multiview' needs a multiview fit (MultiviewFit)")
+        elif spec.needs_geometry:
+            raise SeacolourError(f"mode {self.mode!r} needs a multiview fit (MultiviewFit)")
         if fit is not None:
             h, w, g = self.height, self.width, fit.grid
             a_star, b, c, sigma_r = upsample_fit(fit)
@@ -213,20 +213,10 @@ class CorrectionParams:
         22: in units of the mean) where fitted and of the per-pixel ``std / mean`` where not
         (``attenuation``), the reflectances' ``std / mean`` (``multiview``).
         """
-        if not self.natural or self.mode in ("none", "greyworld"):
+        contrast = get_mode(self.mode).contrast
+        if not self.natural or contrast is None:
             return self.target_mean, self.target_std
-        if self.mode == "pixel":
-            ratio = np.median(self.pixel_std / np.maximum(self.pixel_mean, STD_FLOOR))
-        elif self.mode == "attenuation":
-            # What each pixel and channel is corrected with: Eq. 22's sigma_R where fitted,
-            # the per-pixel spread where it falls back (a whole channel may, e.g. one that
-            # does not decay with range), so a fallback channel is not stretched to the
-            # fitted channels' contrast and clipped.
-            ratio = np.median(np.where(self.reason == 0, self.sigma_r,
-                                       self.pixel_std / np.maximum(self.pixel_mean, STD_FLOOR)))
-        else:
-            mv = self.multiview
-            ratio = np.mean(mv.reflectance_std / np.maximum(mv.reflectance_mean, STD_FLOOR))
+        ratio = contrast(self)
         return self.target_mean, float(min(max(self.target_mean * ratio, STD_FLOOR), 0.5))
 
     def gain(self, stem: str) -> float:
@@ -238,7 +228,7 @@ class CorrectionParams:
         """
         if self.exposure is None:
             return 1.0
-        return self.exposure.gain(stem, free=self.mode in ("none", "greyworld"))
+        return self.exposure.gain(stem, free=not get_mode(self.mode).models_lighting)
 
     def with_mode(self, mode: str) -> CorrectionParams:
         """The same statistics, fits and exposures, applied with another mode.
@@ -252,7 +242,7 @@ class CorrectionParams:
             global_std=self.global_std, pixel_mean=self.pixel_mean, pixel_std=self.pixel_std,
             fit=self.fit, multiview=self.multiview,
             samples=self.samples, survey=self.survey, exposure=self.exposure,
-            selection=self.selection, natural=self.natural)
+            selection=self.selection, natural=self.natural, mode_params=self.mode_params)
 
 
 def _summary(values: np.ndarray) -> dict:
@@ -262,7 +252,7 @@ def _summary(values: np.ndarray) -> dict:
             "max": int(values.max())}
 
 
-def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
+def correction_params(stats: SurveyStats, mode: ModeName | str = "attenuation", *,
                       fit: AttenuationFit | None = None,
                       multiview: MultiviewFit | None = None,
                       target_mean: float | None = None, target_std: float | None = None,
@@ -275,8 +265,9 @@ def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
     ----------
     stats : SurveyStats
         Accumulated statistics.
-    mode : {"greyworld", "pixel", "attenuation", "multiview"}, optional
-        Correction to apply.
+    mode : {"none", "greyworld", "pixel", "attenuation", "multiview"} or str, optional
+        Correction to apply (a mode of :data:`seacolour.modes.MODES`); every registered
+        mode's ``fit`` hook runs on ``stats`` (``mode_params``).
     fit : AttenuationFit, optional
         A fit of ``stats``; for mode ``"attenuation"`` without one, ``fit_attenuation(stats,
         **fit_options)`` is run.
@@ -303,8 +294,7 @@ def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
     """
     if not isinstance(stats, SurveyStats):
         raise SeacolourError(f"stats must be a SurveyStats, got {type(stats).__name__}")
-    if mode not in MODES:
-        raise SeacolourError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    spec = get_mode(mode)
     g_mean, g_std = global_moments(stats)
     natural = natural_target(g_mean, g_std)
     is_natural = target_std is None
@@ -313,12 +303,14 @@ def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
     check_target(target_mean, target_std)
     if fit is not None and fit_options:
         raise SeacolourError("pass either fit or fit_options, not both")
-    if fit is None and mode == "attenuation":
+    if fit is None and spec.needs_fit:
         fit = fit_attenuation(stats, **(fit_options or {}))
     if fit is not None and (fit.height, fit.width, fit.grid) != (stats.height, stats.width,
                                                                  stats.grid):
         raise SeacolourError("fit does not belong to stats (image size or grid differ)")
     p_mean, p_std = pixel_moments(stats)
+    # every registered mode's own parameters, so that one model serves each (with_mode)
+    mode_params = {name: m.fit(stats) for name, m in MODES.items() if m.fit is not None}
     samples = {
         "images": stats.n_images,
         "images_with_range": stats.n_with_range,
@@ -333,96 +325,7 @@ def correction_params(stats: SurveyStats, mode: str = "attenuation", *,
         width=stats.width, global_mean=g_mean, global_std=g_std,
         pixel_mean=p_mean.astype(np.float32), pixel_std=p_std.astype(np.float32), fit=fit,
         multiview=multiview, samples=samples, survey=dict(survey or {}), exposure=exposure,
-        natural=is_natural)
-
-
-SPREAD_RATIO = 0.25
-"""Least spread of the attenuation model, as a share of the pixel's own (Eq. 22's sigma(d))."""
-
-
-@njit(cache=True, nogil=True)
-def _finish(y):
-    # NaN only comes from a NaN input; write it as 0 like seacolour.survey.io.write_image.
-    if not (y == y):
-        return np.float32(0.0)
-    return np.float32(min(max(y, 0.0), 1.0))
-
-
-@njit(cache=True, nogil=True)
-def _correct_greyworld(image, gain, offset, out):
-    height, width, _ = image.shape
-    for v in range(height):
-        for u in range(width):
-            for ch in range(3):
-                out[v, u, ch] = _finish(gain[ch] * np.float64(image[v, u, ch]) + offset[ch])
-
-
-@njit(cache=True, nogil=True)
-def _correct_pixelwise(image, ranges, use_range, a_star, b, c, sigma_r, reason,
-                       p_mean, p_std, d_lo, d_hi, mu_y, sigma_y, floor, out):
-    ratio = np.float32(SPREAD_RATIO)
-    # float32 arithmetic (the maps are float32): twice as fast as float64, exp above all,
-    # and its rounding (1e-7 relative) is far below a 16-bit output's step (1.5e-5).
-    height, width, _ = image.shape
-    lo, hi = np.float32(d_lo), np.float32(d_hi)
-    mean, spread, least = np.float32(mu_y), np.float32(sigma_y), np.float32(floor)
-    for v in range(height):
-        for u in range(width):
-            d = np.float32(ranges[v, u]) if use_range else np.float32(np.nan)
-            known = math.isfinite(d)
-            if known:
-                # Hold the model at the ranges it was fitted on; extrapolating the
-                # exponential far beyond them sends sigma_x to 0 and the gain to infinity.
-                d = min(max(d, lo), hi)
-            for ch in range(3):
-                if known and reason[v, u, ch] == 0:
-                    g = a_star[v, u, ch] * math.exp(-b[v, u, ch] * d)
-                    mu = g + c[v, u, ch]
-                    sd = g * sigma_r[v, u, ch]
-                    # A curve fitted to few or scene-dominated samples can predict almost
-                    # no spread at some range: its gain then turns noise into black, blue
-                    # and red speckle. Bound the gain at SPREAD_RATIO times the pixel's.
-                    bound = ratio * p_std[v, u, ch]
-                    if sd < bound:
-                        sd = bound
-                else:
-                    mu = p_mean[v, u, ch]
-                    sd = p_std[v, u, ch]
-                if not (sd > least):
-                    sd = least
-                y = mean + spread * (np.float32(image[v, u, ch]) - mu) / sd
-                out[v, u, ch] = _finish(y)
-
-
-def fill_ranges(ranges: np.ndarray) -> np.ndarray | None:
-    """The range map a range-dependent correction uses: no holes, no depth edges.
-
-    Unknown ranges are filled smoothly from their known neighbours, and the pixels near a
-    depth discontinuity (:func:`seacolour.rangemap.depth_edges`) are refilled likewise from
-    their surroundings: a range map from an imperfect mesh puts the near surface's range on
-    pixels of the far one (and vice versa) along a silhouette, which Eq. 18-20 turns into
-    a bright or dark halo, and switching a hole's pixels to another correction (Eq. 15)
-    leaves a step at its border.
-
-    Parameters
-    ----------
-    ranges : numpy.ndarray
-        ``(H, W)`` range map, NaN (or <= 0) where unknown.
-
-    Returns
-    -------
-    numpy.ndarray or None
-        ``(H, W)`` float32 ranges, all known; None if the map has no known range.
-    """
-    if not known_ranges(ranges).any():
-        return None
-    return np.ascontiguousarray(refill_ranges(np.asarray(ranges, dtype=np.float32)),
-                                dtype=np.float32)
-
-
-_DUMMY_RANGES = np.full((1, 1), np.nan, dtype=np.float32)
-_DUMMY_MAP = np.zeros((1, 1, 3), dtype=np.float32)
-_DUMMY_REASON = np.ones((1, 1, 3), dtype=np.uint8)
+        natural=is_natural, mode_params=mode_params)
 
 
 def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: CorrectionParams,
@@ -484,38 +387,4 @@ def correct_image(image: np.ndarray, ranges: np.ndarray | None, params: Correcti
     if gain != 1.0:
         image = image / np.float32(gain)
     out = np.empty((h, w, 3), dtype=np.float32)
-    if params.mode == "none":
-        np.clip(np.nan_to_num(image, nan=0.0), 0.0, 1.0, out=out)
-        return out
-    if params.mode == "greyworld":
-        gain = sigma_y / params.global_std
-        _correct_greyworld(image, gain, mu_y - gain * params.global_mean, out)
-        return out
-    if params.mode == "multiview" and ranges is not None and rays is not None:
-        rays = np.asarray(rays)
-        if rays.shape != (h, w, 3):
-            raise SeacolourError(f"rays must have shape {(h, w, 3)}, got {rays.shape}")
-        physical = correct_multiview(image, ranges, rays, params.multiview, mu_y, sigma_y,
-                                     stem=stem)
-        _correct_pixelwise(image, _DUMMY_RANGES, False, _DUMMY_MAP, _DUMMY_MAP, _DUMMY_MAP,
-                           _DUMMY_MAP, _DUMMY_REASON, params.pixel_mean, params.pixel_std,
-                           0.0, 1.0, mu_y, sigma_y, STD_FLOOR, out)
-        known = np.isfinite(physical)
-        out[known] = np.clip(physical[known], 0.0, 1.0)
-        return out
-    use_range = params.mode == "attenuation" and ranges is not None
-    if use_range:
-        ranges = fill_ranges(ranges)
-        use_range = ranges is not None
-    if use_range:
-        edges = params.fit.edges  # type: ignore[union-attr]
-        _correct_pixelwise(image, np.ascontiguousarray(ranges), True, params.a_star, params.b,
-                           params.c, params.sigma_r, params.reason, params.pixel_mean,
-                           params.pixel_std, float(edges[0]), float(edges[-1]), mu_y, sigma_y,
-                           STD_FLOOR, out)
-    else:
-        _correct_pixelwise(image, _DUMMY_RANGES, False, _DUMMY_MAP, _DUMMY_MAP, _DUMMY_MAP,
-                           _DUMMY_MAP, _DUMMY_REASON, params.pixel_mean, params.pixel_std,
-                           0.0, 1.0, mu_y, sigma_y, STD_FLOOR, out)
-    return out
-
+    return get_mode(params.mode).apply(image, ranges, params, out, mu_y, sigma_y, rays, stem)

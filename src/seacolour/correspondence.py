@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from seacolour.errors import SeacolourError
-from seacolour.evaluate import PointStats, inconsistency_index
+from seacolour.pointstats import PointStats, inconsistency_index
 from seacolour.survey.io import SurveyError
 
 __all__ = [
@@ -279,7 +279,7 @@ def track_inconsistency(samples: TrackSamples | PointStats, *, min_views: int = 
     """Scale-free inconsistency of an image set on its SfM tracks.
 
     The mean variance across the views of a track over the variance of all samples of the
-    kept tracks, per channel (:func:`seacolour.evaluate.inconsistency_index`): 0 when every
+    kept tracks, per channel (:func:`seacolour.pointstats.inconsistency_index`): 0 when every
     view records the same value, about 1 when views of one point agree no better than views
     of different points.
 
@@ -304,6 +304,25 @@ def track_inconsistency(samples: TrackSamples | PointStats, *, min_views: int = 
     ValueError
         If a channel's samples have no spread at all: a constant image set cannot be scored
         as consistent (it has destroyed the image), so it is refused rather than scored 0.
+
+    Examples
+    --------
+    Two tracks (a dark and a bright point), each seen by three images; ``views`` holds what
+    each image sampled at the two tracks, the same in R, G and B:
+
+    >>> from seacolour.pointstats import PointStats
+    >>> def score(views, mask=None):
+    ...     stats = PointStats.zeros(2)
+    ...     for view in views:  # one image: one sample per track
+    ...         stats.add(np.arange(2), np.repeat(np.array(view)[:, None], 3, axis=1))
+    ...     index, kept = track_inconsistency(stats, mask=mask)
+    ...     return round(index["mean"], 3), kept
+    >>> score([[0.2, 0.6], [0.2, 0.6], [0.2, 0.6]])  # every view agrees
+    (0.0, 2)
+    >>> score([[0.2, 0.6], [0.3, 0.5], [0.1, 0.7]])  # the views disagree a little
+    (0.214, 2)
+    >>> score([[0.2, 0.6], [0.3, 0.5], [0.1, 0.7]], mask=np.array([True, False]))[1]
+    1
     """
     stats = samples.stats if isinstance(samples, TrackSamples) else samples
     if mask is not None:

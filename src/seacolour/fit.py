@@ -31,12 +31,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
+from seacolour.checks import check_choice, check_positive_int, check_target
 from seacolour.errors import SeacolourError
+from seacolour.rangemap import inpaint_ranges
 from seacolour.stats import SurveyStats, global_moments, pixel_moments
 
 Mapper = Callable[[Callable, Sequence], Sequence]
 
 __all__ = [
+    "PAPER_TARGET_MEAN",
+    "PAPER_TARGET_STD",
     "REASONS",
     "STD_FLOOR",
     "AttenuationFit",
@@ -58,6 +62,12 @@ REASONS: dict[int, str] = {
 }
 FITTED, FEW_SAMPLES, NARROW_RANGE, BOUND, DEGENERATE = range(5)
 
+#: The paper's target of every channel (Bryson et al., RSS 2012; linear intensities): the
+#: defaults of the grey-world functions here; the stages default to the survey's own
+#: (:func:`natural_target`).
+PAPER_TARGET_MEAN = 0.5
+PAPER_TARGET_STD = 0.16
+
 #: Smallest standard deviation of the original intensities used in a gain sigma_y / sigma_x
 #: (a pixel that never changes would otherwise get an infinite gain).
 STD_FLOOR = 1e-4
@@ -65,19 +75,6 @@ STD_FLOOR = 1e-4
 # Bounds that keep every parameter finite in float32.
 _A_MIN, _A_MAX = 1e-6, 1e30
 _SR_MIN, _SR_MAX = 1e-6, 1e6
-
-
-def check_target(target_mean: float, target_std: float) -> tuple[float, float]:
-    try:
-        mean, std = float(target_mean), float(target_std)
-    except (TypeError, ValueError):
-        raise SeacolourError(f"target_mean and target_std must be numbers, got "
-                             f"{target_mean!r}, {target_std!r}") from None
-    if not math.isfinite(mean):
-        raise SeacolourError(f"target_mean must be finite, got {target_mean!r}")
-    if not (math.isfinite(std) and std > 0):
-        raise SeacolourError(f"target_std must be finite and > 0, got {target_std!r}")
-    return mean, std
 
 
 def natural_target(global_mean: np.ndarray, global_std: np.ndarray) -> tuple[float, float]:
@@ -102,13 +99,14 @@ def natural_target(global_mean: np.ndarray, global_std: np.ndarray) -> tuple[flo
     sigma = np.asarray(global_std, dtype=np.float64)
     mean = float(np.mean(mu))
     if not (np.isfinite(mean) and mean > 0):
-        return 0.5, 0.16  # a black survey has no level of its own: the paper's target
+        # a black survey has no level of its own: the paper's target
+        return PAPER_TARGET_MEAN, PAPER_TARGET_STD
     ratio = float(np.mean(sigma / np.maximum(mu, STD_FLOOR)))
     return mean, min(max(mean * ratio, STD_FLOOR), 0.5)
 
 
-def grey_world(stats: SurveyStats, target_mean: float = 0.5, target_std: float = 0.16
-               ) -> tuple[np.ndarray, np.ndarray]:
+def grey_world(stats: SurveyStats, target_mean: float = PAPER_TARGET_MEAN,
+               target_std: float = PAPER_TARGET_STD) -> tuple[np.ndarray, np.ndarray]:
     """Survey-wide grey-world gain and offset per channel (Eq. 13-14).
 
     ``m = sigma_y / sigma_x`` and ``n = mu_y - m mu_x`` with ``mu_x``, ``sigma_x`` over all
@@ -126,6 +124,19 @@ def grey_world(stats: SurveyStats, target_mean: float = 0.5, target_std: float =
     -------
     m, n : numpy.ndarray
         ``(3,)`` float64 gain and offset.
+
+    Examples
+    --------
+    A survey of mean 0.3 and standard deviation 0.1 in every channel, mapped to the paper's
+    target (``m = 0.16 / 0.1``, ``n = 0.5 - m * 0.3``):
+
+    >>> from seacolour.stats import SurveyStats, accumulate
+    >>> stats = SurveyStats.empty(2, 3, np.linspace(1.0, 3.0, 5))
+    >>> for level in (0.2, 0.4):
+    ...     accumulate(stats, np.full((2, 3, 3), level, np.float32), None)
+    >>> m, n = grey_world(stats, target_mean=0.5, target_std=0.16)
+    >>> m.round(6).tolist(), n.round(6).tolist()
+    ([1.6, 1.6, 1.6], [0.02, 0.02, 0.02])
     """
     mu_y, sigma_y = check_target(target_mean, target_std)
     mean, std = global_moments(stats)
@@ -133,8 +144,9 @@ def grey_world(stats: SurveyStats, target_mean: float = 0.5, target_std: float =
     return m, mu_y - m * mean
 
 
-def pixel_grey_world(stats: SurveyStats, target_mean: float = 0.5, target_std: float = 0.16,
-                     min_count: int = 2) -> tuple[np.ndarray, np.ndarray]:
+def pixel_grey_world(stats: SurveyStats, target_mean: float = PAPER_TARGET_MEAN,
+                     target_std: float = PAPER_TARGET_STD, min_count: int = 2
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel grey-world gain and offset (Eq. 16-17), the correction of Eq. 15.
 
     Pixels seen fewer than ``min_count`` times use the survey-wide moments of their
@@ -144,6 +156,18 @@ def pixel_grey_world(stats: SurveyStats, target_mean: float = 0.5, target_std: f
     -------
     m, n : numpy.ndarray
         ``(H, W, 3)`` float64 gain and offset.
+
+    Examples
+    --------
+    The darker (vignetted) left pixel gets the larger gain, so both reach the target:
+
+    >>> from seacolour.stats import SurveyStats, accumulate
+    >>> stats = SurveyStats.empty(1, 2, np.linspace(1.0, 3.0, 5))
+    >>> for gain in (1.0, 2.0):
+    ...     accumulate(stats, gain * np.array([[[0.1] * 3, [0.3] * 3]], np.float32), None)
+    >>> m, n = pixel_grey_world(stats, target_mean=0.5, target_std=0.16)
+    >>> m.shape, m[0, :, 0].round(6).tolist(), n[0, :, 0].round(6).tolist()
+    ((1, 2, 3), [3.2, 1.066667], [0.02, 0.02])
     """
     mu_y, sigma_y = check_target(target_mean, target_std)
     mean, std = pixel_moments(stats, min_count=min_count)
@@ -200,9 +224,7 @@ class AttenuationFit:
 
     def __post_init__(self) -> None:
         for name in ("height", "width", "grid"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise SeacolourError(f"{name} must be a positive integer, got {value!r}")
+            check_positive_int(name, getattr(self, name))
         shape = (-(-self.height // self.grid), -(-self.width // self.grid), 3)
         for name, dtype, shp in (("a_star", np.float32, shape), ("b", np.float32, shape),
                                  ("c", np.float32, shape), ("sigma_r", np.float32, shape),
@@ -632,9 +654,7 @@ def _pooled(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     weighted neighbour within reach take the smooth fill of the rest
     (:func:`seacolour.rangemap.inpaint_ranges`), or the overall weighted mean.
     """
-    import cv2
-
-    from seacolour.rangemap import inpaint_ranges
+    import cv2  # optional at import: only this fill needs OpenCV
 
     w = np.where(np.isfinite(values), weights, 0.0).astype(np.float64)
     total = w.sum()
@@ -1025,11 +1045,30 @@ def fit_attenuation(stats: SurveyStats, *, share: str = "image",
     -------
     AttenuationFit
         Parameters at the grid resolution of ``stats``; finite everywhere.
+
+    Examples
+    --------
+    Forty 8x8 images of a textured surface (reflectance 0.8-1.2) at 1-3 m, rendered with
+    Eq. 7, ``I = R (0.6 exp(-0.5 d)) + 0.02``, and accumulated on 4x4-pixel cells: the fit
+    finds the attenuation and the lighting again, in every cell and channel.
+
+    >>> from seacolour.stats import SurveyStats, accumulate, range_bin_edges
+    >>> rng = np.random.default_rng(0)
+    >>> ranges = [rng.uniform(1.0, 3.0, (8, 8)) for _ in range(40)]
+    >>> stats = SurveyStats.empty(8, 8, range_bin_edges(ranges, bins=8), grid=4)
+    >>> for r in ranges:
+    ...     reflectance = rng.uniform(0.8, 1.2, (8, 8, 3))
+    ...     image = reflectance * 0.6 * np.exp(-0.5 * r)[..., None] + 0.02
+    ...     accumulate(stats, image.astype(np.float32), r)
+    >>> fit = fit_attenuation(stats)
+    >>> fit.b.shape, int(fit.reason.max())  # 2x2 cells, 3 channels; reason 0: fitted
+    ((2, 2, 3), 0)
+    >>> bool(np.allclose(fit.b, 0.5, atol=0.1)), bool(np.allclose(fit.a_star, 0.6, atol=0.05))
+    (True, True)
     """
     if not isinstance(stats, SurveyStats):
         raise SeacolourError(f"stats must be a SurveyStats, got {type(stats).__name__}")
-    if share not in SHARES:
-        raise SeacolourError(f"share must be one of {', '.join(SHARES)}, got {share!r}")
+    check_choice("share", share, SHARES)
     hc, wc = stats.cell_shape
     n_cells = hc * wc
     nb = stats.bins
@@ -1046,8 +1085,7 @@ def fit_attenuation(stats: SurveyStats, *, share: str = "image",
     c_lo, c_hi = _check_bounds("c_bounds", c_bounds)
     for name, value in (("min_count", min_count), ("min_bins", min_bins),
                         ("search_points", search_points)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise SeacolourError(f"{name} must be a positive integer, got {value!r}")
+        check_positive_int(name, value)
     if search_points < 3:
         raise SeacolourError(f"search_points must be >= 3, got {search_points!r}")
     if min_bins < 3:
@@ -1062,9 +1100,7 @@ def fit_attenuation(stats: SurveyStats, *, share: str = "image",
             raise SeacolourError(f"{name} must be a finite number, got {value!r}")
     if min_spread < 0:
         raise SeacolourError(f"min_spread must be >= 0, got {min_spread!r}")
-    if isinstance(row_chunk, bool) or not isinstance(row_chunk, (int, np.integer)) \
-            or row_chunk < 1:
-        raise SeacolourError(f"row_chunk must be a positive integer, got {row_chunk!r}")
+    check_positive_int("row_chunk", row_chunk)
     kernel_args = (b_lo, b_hi, c_lo, c_hi, int(search_points), float(min_count),
                    int(min_bins), float(min_spread), float(min_r2))
     moments = stats.bin_moments.reshape(n_cells, nb, 9)
@@ -1207,8 +1243,7 @@ def upsample_params(params: np.ndarray, grid: int, height: int, width: int,
         input and float64 otherwise.
     """
     for name, value in (("grid", grid), ("height", height), ("width", width)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise SeacolourError(f"{name} must be a positive integer, got {value!r}")
+        check_positive_int(name, value)
     params = np.asarray(params)
     hc, wc = -(-height // grid), -(-width // grid)
     if params.ndim not in (2, 3) or params.shape[:2] != (hc, wc):

@@ -26,12 +26,12 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from seacolour.errors import SeacolourError
+from seacolour.layout import IMAGES_DIR, LOCK_NAME, MESH_NAMES, RANGES_DIR, SFM_DIR
+from seacolour.survey.contract import Survey
 from seacolour.survey.io import WriteError
 
 __all__ = ["LOCK_NAME", "FolderBusyError", "OutputPathError", "check_not_in_use", "check_output",
            "check_output_folder", "check_outputs", "output_lock", "survey_inputs"]
-
-LOCK_NAME = ".seacolour.lock"
 
 # Folders this process holds, so that a stage inside another (``run`` calls ``correct``)
 # can take the lock of the folder its caller already holds: flock would refuse a second
@@ -80,13 +80,11 @@ def survey_inputs(survey: object, *, writes_ranges: bool = False) -> list[tuple[
         ``images/``, ``ranges/`` (unless ``writes_ranges``), ``sfm/``, ``mesh.ply`` and
         ``mesh.obj`` (and the discovered mesh), whether or not they exist.
     """
-    from seacolour.survey.contract import Survey
-
     # (not getattr(survey, "root"): every Path has a .root too, "/")
     root = survey.root if isinstance(survey, Survey) else Path(survey)
-    names = ["images", "sfm", "mesh.ply", "mesh.obj"]
+    names = [IMAGES_DIR, SFM_DIR, *MESH_NAMES]
     if not writes_ranges:
-        names.insert(1, "ranges")
+        names.insert(1, RANGES_DIR)
     found = [(root / name, name) for name in names]
     mesh = survey.mesh if isinstance(survey, Survey) else None
     if mesh is not None:

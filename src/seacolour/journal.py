@@ -21,7 +21,7 @@ from pathlib import Path
 from seacolour.errors import SeacolourError
 from seacolour.survey.io import TEMP_PREFIX, write_bytes_atomic
 
-__all__ = ["Journal", "file_digest", "fingerprint", "read_skipped"]
+__all__ = ["Journal", "file_digest", "fingerprint", "read_skipped", "remove_temporaries"]
 
 
 def file_digest(path: str | os.PathLike) -> str:
@@ -89,7 +89,7 @@ class Journal:
                     "not made by this same job; pass overwrite=True (--overwrite) to replace "
                     "them")
             journal.done = {t for t in targets if t.exists()}
-            _remove_temporaries({t.parent for t in targets})
+            remove_temporaries({t.parent for t in targets})
         journal._write(complete=False, skipped=[])
         return journal
 
@@ -116,7 +116,7 @@ def read_skipped(path: str | os.PathLike) -> list[str]:
         return []
 
 
-def _remove_temporaries(folders: set[Path]) -> None:
+def remove_temporaries(folders: set[Path]) -> None:
     """Delete the temporary files an interrupted atomic write left.
 
     Only ours (:data:`seacolour.survey.io.TEMP_PREFIX`): a user's ``.notes.tmp.txt`` in

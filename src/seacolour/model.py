@@ -10,7 +10,8 @@ A model file is a NumPy ``.npz`` archive, read with ``allow_pickle=False``. Its 
      "fit": {"options": {...}, "diagnostics": {"fitted": ..., ...}} | null,
      "multiview": {"attenuation": [...], "backscatter": [...], "rig": {...}, ...} | null,
      "samples": {...}, "survey": {...},             # free-form survey description
-     "arrays": {"pixel_mean": {"shape": [...], "dtype": "float32"}, ...}}
+     "arrays": {"pixel_mean": {"shape": [...], "dtype": "float32"}, ...},
+     "mode_params": {"MODE": {...}}}                # only with a registered mode's own
 
 The other entries are the arrays: ``global_mean``, ``global_std`` ``(3,)``; ``pixel_mean``,
 ``pixel_std`` ``(H, W, 3)``; with a fit, at grid resolution ``(Hc, Wc, 3)``: ``a_star``,
@@ -34,19 +35,22 @@ from pathlib import Path
 import numpy as np
 
 import seacolour
-from seacolour.correct import MODES, CorrectionParams
+from seacolour.correct import CorrectionParams
 from seacolour.errors import SeacolourError
 from seacolour.exposure import ExposureFit
 from seacolour.fit import AttenuationFit
+from seacolour.layout import MODEL_NAME
+from seacolour.modes import MODES
 from seacolour.multiview import MultiviewFit
-from seacolour.survey.io import write_bytes_atomic
+from seacolour.survey.headers import npy_layout
+from seacolour.survey.io import MAX_PIXELS, pixel_count, write_bytes_atomic
 
 __all__ = ["FORMAT", "VERSION", "ModelFieldError", "load_model", "model_summary", "save_model"]
 
 FORMAT = "seacolour-model"
 VERSION = 1
-#: The model's file name where a stage picks it (``SURVEY/seacolour/``, a run folder).
-MODEL_NAME = "model.npz"
+# MODEL_NAME, the model's file name where a stage picks it (``SURVEY/seacolour/``, a run
+# folder), is a name of the folders' layout (seacolour.layout).
 
 _FIT_ARRAYS = ("a_star", "b", "c", "sigma_r", "r2", "reason")
 
@@ -103,6 +107,8 @@ def model_bytes(params: CorrectionParams, *, survey: dict | None = None) -> byte
         "arrays": {name: {"shape": list(a.shape), "dtype": str(a.dtype)}
                    for name, a in arrays.items()},
     }
+    if params.mode_params:  # a registered mode's own parameters (none for the built-in ones)
+        header["mode_params"] = _json_safe("mode_params", params.mode_params)
     buf = io.BytesIO()
     np.savez(buf, header=np.array(json.dumps(header, allow_nan=False)), **arrays)
     return buf.getvalue()
@@ -197,8 +203,6 @@ def load_model(path: str | os.PathLike, expect_size: tuple[int, int] | None = No
         version, corrupt, has a header field of the wrong type (naming the field), declares
         more than it holds, or is for images of another size than ``expect_size``.
     """
-    from seacolour.survey.io import MAX_PIXELS
-
     path = Path(path)
     limit = float(MAX_PIXELS if max_pixels is None else max_pixels)
     if expect_size is not None:
@@ -338,8 +342,6 @@ def _read_entry(archive: zipfile.ZipFile, info: zipfile.ZipInfo, name: str, *,
                 kinds: str = _NUMERIC_KINDS,
                 expect: tuple[tuple[int, ...], np.dtype] | None = None) -> np.ndarray:
     """One ``.npy`` entry, its own header checked before its data are allocated."""
-    from seacolour.survey.headers import npy_layout
-
     with archive.open(info) as entry:
         shape, dtype = npy_layout(entry)
         nbytes = math.prod(shape) * dtype.itemsize
@@ -408,8 +410,6 @@ def _validate_header(header: dict, limit: float) -> None:
     Also refuses an ``image_size`` over ``limit`` pixels and ``arrays`` entries of other
     shapes than the image size allows, before any array is read.
     """
-    from seacolour.survey.io import _count
-
     mode = header.get("mode")
     if mode not in MODES:
         raise ModelFieldError("mode", "one of " + ", ".join(MODES), mode)
@@ -422,7 +422,8 @@ def _validate_header(header: dict, limit: float) -> None:
     width = _field(header, "image_size.width", _POSITIVE, required=True)
     if height * width > limit:
         raise _TooLarge(f"model header field 'image_size' declares {width}x{height} pixels "
-                        f"({_count(height * width)}), more than --max-pixels {_count(limit)}")
+                        f"({pixel_count(height * width)}), more than --max-pixels "
+                        f"{pixel_count(limit)}")
     _field(header, "grid", _POSITIVE, required=True)
     fit = _field(header, "fit", _OBJECT)
     edges = ("a list of at least 2 increasing finite numbers",
@@ -453,6 +454,7 @@ def _validate_header(header: dict, limit: float) -> None:
             _field(header, f"exposure.{key}", _NUMBER)
     if _field(header, "selection", _OBJECT):
         _validate_selection(header)
+    _map_of(header, "mode_params", _OBJECT)
     _validate_arrays(header, height, width)
 
 
@@ -543,7 +545,8 @@ def _params_from(header: dict, arrays: dict[str, np.ndarray]) -> CorrectionParam
         samples=dict(header.get("samples") or {}), survey=dict(header.get("survey") or {}),
         exposure=(None if header.get("exposure") is None
                   else ExposureFit.from_dict(dict(header["exposure"]))),
-        selection=dict(header.get("selection") or {}), natural=bool(target.get("natural")))
+        selection=dict(header.get("selection") or {}), natural=bool(target.get("natural")),
+        mode_params=dict(header.get("mode_params") or {}))
 
 
 def model_summary(params: CorrectionParams) -> dict:
@@ -596,4 +599,6 @@ def model_summary(params: CorrectionParams) -> dict:
                                "lighting_evidence": params.exposure.lighting_evidence}
     if params.selection:
         summary["selection"] = params.selection
+    if params.mode_params:
+        summary["mode_params"] = params.mode_params
     return summary

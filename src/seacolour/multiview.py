@@ -83,6 +83,7 @@ from numba import njit
 
 from seacolour.errors import SeacolourError
 from seacolour.fit import check_target
+from seacolour.geometry import ViewCuller, clean_footprint, sample_bilinear, sample_surface_points
 from seacolour.rangemap import depth_edges, refill_ranges
 from seacolour.sfm.model import View
 
@@ -424,9 +425,6 @@ class SurfaceObserver:
     @classmethod
     def of(cls, vertices: np.ndarray, faces: np.ndarray, views: Sequence[View],
            n_points: int = 20000, seed: int = 0) -> SurfaceObserver:
-        from seacolour.evaluate import sample_surface_points
-        from seacolour.texture import ViewCuller
-
         points, face = sample_surface_points(vertices, faces, n_points, seed)
         tri = vertices[faces[face]]
         normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -437,16 +435,13 @@ class SurfaceObserver:
 
     def __call__(self, stem: str, image: np.ndarray, ranges: np.ndarray | None
                  ) -> Observations:
-        from seacolour.evaluate import sample_bilinear
-        from seacolour.texture import _clean_footprint
-
         view = self.views.get(stem)
         if view is None or ranges is None:
             return Observations.empty()
         index, uv = self.culler.visible(view, ranges)
         x = self.points[index]
         dist = np.linalg.norm(x - view.centre, axis=1)
-        clean = _clean_footprint(ranges, uv, dist, self.tolerance)
+        clean = clean_footprint(ranges, uv, dist, self.tolerance)
         edges = depth_edges(ranges)
         h, w = ranges.shape
         col = np.clip(np.floor(uv[:, 0]).astype(np.int64), 0, w - 1)

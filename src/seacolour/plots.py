@@ -42,11 +42,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from seacolour.checks import check_int, check_new_file
 from seacolour.correct import CorrectionParams
 from seacolour.errors import SeacolourError
 from seacolour.exposure import ExposureFit
 from seacolour.fit import REASONS, STD_FLOOR
+from seacolour.layout import PLOTS_DIR
 from seacolour.model import load_model
+from seacolour.modes import MODES
 from seacolour.progress import Progress, track
 from seacolour.scheduler import default_workers
 from seacolour.survey import (
@@ -124,8 +127,7 @@ def _check_out(out: str | os.PathLike, overwrite: bool) -> Path:
     path = Path(out)
     if path.suffix.lower() != ".png":
         raise SeacolourError(f"out must be a .png path, got {path}")
-    if path.exists() and not overwrite:
-        raise SeacolourError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
+    check_new_file(path, overwrite)
     return path
 
 
@@ -260,8 +262,7 @@ def sample_pixels(survey: str | os.PathLike | Survey, pixels: Sequence[tuple[int
         size = (int(expect_size[0]), int(expect_size[1]))
         pix = _check_pixels(pixels, size[1], size[0])
     workers = default_workers() if workers is None else workers
-    if not _is_int(workers) or workers < 1:
-        raise SeacolourError(f"workers must be an integer >= 1, got {workers!r}")
+    check_int("workers", workers, 1)
 
     def pick(item: SurveyItem, loaded: tuple[np.ndarray, np.ndarray | None] | None = None
              ) -> tuple[np.ndarray, np.ndarray]:
@@ -311,7 +312,7 @@ def _check_uv(params: CorrectionParams, u: object, v: object) -> tuple[int, int]
 
 def _curve_kinds(params: CorrectionParams, u: int, v: int) -> list[str]:
     """Per channel what :func:`fit_curves` draws: ``"fitted"`` or why it falls back."""
-    if params.mode != "attenuation":
+    if not MODES[params.mode].needs_fit:
         return [f"mode {params.mode}"] * 3
     return [REASONS[int(params.reason[v, u, ch])] for ch in range(3)]  # type: ignore[index]
 
@@ -350,14 +351,15 @@ def fit_curves(params: CorrectionParams, u: int, v: int, d: object
     d = np.asarray(d, dtype=np.float64)
     scalar = d.ndim == 0
     d = d.reshape(-1)
-    if params.mode == "greyworld":
+    moments = MODES[params.mode].moments
+    if moments == "survey":
         mean, std = params.global_mean, params.global_std
     else:
         mean = params.pixel_mean[v, u].astype(np.float64)
         std = params.pixel_std[v, u].astype(np.float64)
     mu = np.broadcast_to(mean, (d.size, 3)).copy()
     sigma = np.broadcast_to(std, (d.size, 3)).copy()
-    if params.mode == "attenuation":
+    if moments == "range":
         edges = params.edges
         known = np.isfinite(d)
         dc = np.clip(d[known], edges[0], edges[-1])
@@ -380,14 +382,15 @@ def _curve_label(params: CorrectionParams, u: int, v: int, ch: int, kind: str) -
         a, b, c, s = (float(m[v, u, ch]) for m in (params.a_star, params.b, params.c,
                                                   params.sigma_r))
         return f"μ = {a:.3g}·exp(−{b:.3g} d) {'+' if c >= 0 else '−'} {abs(c):.3g}, σ_R = {s:.3g}"
-    return "per-pixel mean" if kind != "mode greyworld" else "survey mean"
+    survey = kind.startswith("mode ") and MODES[params.mode].moments == "survey"
+    return "survey mean" if survey else "per-pixel mean"
 
 
 def _draw_pixel_fits(fig: Figure, samples: PixelSamples, params: CorrectionParams) -> None:
     unit = _range_unit(params)
     n_images = samples.intensity.shape[0]
     axes = fig.subplots(len(samples.pixels), 3, squeeze=False)
-    edges = params.edges if params.mode == "attenuation" else None
+    edges = params.edges if MODES[params.mode].needs_fit else None
     for row, (u, v) in enumerate(samples.pixels.tolist()):
         d = samples.ranges[:, row]
         known = np.isfinite(d)
@@ -613,7 +616,7 @@ def _draw_parameter_maps(fig: Figure, params: CorrectionParams) -> None:
                    None)
         title = (f"Model mode {params.mode!r} has no attenuation fit: per-pixel grey-world "
                  f"moments (Eq. 16-17) shown")
-        if params.mode == "greyworld":  # which this mode does not use: say what it uses
+        if MODES[params.mode].moments == "survey":  # not what it uses: say what it does
             title += ("; the correction uses the survey-wide mean "
                       f"{_rgb(params.global_mean)} and std {_rgb(params.global_std)}")
         fig.suptitle(title, fontsize=10, y=_title_y(fig))
@@ -1126,9 +1129,7 @@ def draw_histograms(image_sets: Mapping[str, ImageSet], stems: Sequence[str], *,
 
 
 def _check_bins(bins: object) -> int:
-    if not _is_int(bins) or bins < 1:
-        raise SeacolourError(f"bins must be an integer >= 1, got {bins!r}")
-    return int(bins)
+    return check_int("bins", bins, 1)
 
 
 # --------------------------------------------------------------------------- all of them
@@ -1180,7 +1181,7 @@ def make_plots(survey: str | os.PathLike | Survey,
         :func:`plot_illumination`) -> written file.
     """
     found = _as_survey(survey)
-    out = Path(out_dir) if out_dir is not None else found.work_dir / "plots"
+    out = Path(out_dir) if out_dir is not None else found.work_dir / PLOTS_DIR
     targets = {name: _check_out(out / file, overwrite) for name, file in PLOT_FILES.items()}
     params = _as_model(model)
     if params.multiview is not None:

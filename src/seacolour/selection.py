@@ -12,15 +12,32 @@ that makes a survey less consistent than doing nothing is never the default.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from seacolour.correspondence import STRUCTURE_FLOOR
 from seacolour.errors import SeacolourError
 
-__all__ = ["CandidateScore", "choose_mode"]
+__all__ = ["CandidateScore", "choose_mode", "unscored_choice"]
 
 FALLBACK = "none"
 """The mode kept when no candidate beats the raw images (exposure normalisation only)."""
+UNSCORED = ("attenuation", "pixel")
+"""The modes ``--mode auto`` keeps unverified, without tracks to score on: the first
+applicable one (the per-pixel grey world applies to every survey)."""
+
+
+def unscored_choice(applicable: Iterable[str]) -> str:
+    """The first of :data:`UNSCORED` among the ``applicable`` modes.
+
+    >>> unscored_choice(["none", "greyworld", "pixel"])
+    'pixel'
+    """
+    applicable = set(applicable)
+    for name in UNSCORED:
+        if name in applicable:
+            return name
+    raise SeacolourError(f"none of the modes {', '.join(UNSCORED)} applies")
 
 
 @dataclass(frozen=True)

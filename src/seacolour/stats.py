@@ -55,6 +55,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from seacolour.checks import check_positive_int
 from seacolour.errors import SeacolourError
 
 __all__ = [
@@ -163,9 +164,9 @@ class SurveyStats:
     n_rejected_binned: int = 0
 
     def __post_init__(self) -> None:
-        self.height = _check_positive_int("height", self.height)
-        self.width = _check_positive_int("width", self.width)
-        self.grid = _check_positive_int("grid", self.grid)
+        self.height = check_positive_int("height", self.height)
+        self.width = check_positive_int("width", self.width)
+        self.grid = check_positive_int("grid", self.grid)
         self.edges = _check_edges(self.edges)
         for name in ("n_images", "n_with_range", "n_out_of_range", "n_rejected",
                      "n_rejected_binned"):
@@ -278,12 +279,6 @@ _ARRAYS = ("global_count", "global_sum", "global_sumsq", "pixel_count", "pixel_s
            "pixel_sumsq", "bin_moments")
 
 
-def _check_positive_int(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise SeacolourError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
-
-
 def _check_edges(edges: object) -> np.ndarray:
     try:
         arr = np.array(edges, dtype=np.float64)
@@ -327,8 +322,14 @@ def range_bin_edges(range_maps: Iterable[np.ndarray], bins: int = 32,
     ------
     ValueError
         If ``bins`` or ``percentiles`` are invalid or no map has a known range.
+
+    Examples
+    --------
+    >>> r = np.array([[1.0, 2.0], [3.0, np.nan]])  # NaN: unknown
+    >>> range_bin_edges([r], bins=4, percentiles=(0, 100)).tolist()
+    [1.0, 1.5, 2.0, 2.5, 3.0]
     """
-    bins = _check_positive_int("bins", bins)
+    bins = check_positive_int("bins", bins)
     lo_pct, hi_pct = (float(p) for p in percentiles)
     if not 0.0 <= lo_pct < hi_pct <= 100.0:
         raise SeacolourError(f"percentiles must satisfy 0 <= lo < hi <= 100, got {percentiles!r}")
@@ -565,6 +566,24 @@ def merge(a: SurveyStats, b: SurveyStats, *, inplace: bool = False) -> SurveySta
     ------
     ValueError
         If the two are not compatible.
+
+    Examples
+    --------
+    Statistics of two halves of a survey merge into those of one pass over all of it:
+
+    >>> edges = np.linspace(1.0, 3.0, 5)
+    >>> rng = np.random.default_rng(0)
+    >>> images = rng.uniform(0, 1, (4, 2, 3, 3)).astype(np.float32)
+    >>> ranges = rng.uniform(1, 3, (4, 2, 3))
+    >>> whole, first, second = (SurveyStats.empty(2, 3, edges) for _ in range(3))
+    >>> for k in range(4):
+    ...     accumulate(whole, images[k], ranges[k])
+    ...     accumulate(first if k < 2 else second, images[k], ranges[k])
+    >>> both = merge(first, second)
+    >>> both.n_images, bool(np.array_equal(both.bin_count, whole.bin_count))
+    (4, True)
+    >>> bool(np.array_equal(both.pixel_sum, whole.pixel_sum))
+    True
     """
     for name, s in (("a", a), ("b", b)):
         if not isinstance(s, SurveyStats):
@@ -617,6 +636,17 @@ def global_moments(stats: SurveyStats) -> tuple[np.ndarray, np.ndarray]:
     ------
     ValueError
         If some channel has no finite sample (nothing accumulated).
+
+    Examples
+    --------
+    Two 2x3 images without range maps, one at 0.2 and one at 0.4 in every channel:
+
+    >>> stats = SurveyStats.empty(2, 3, np.linspace(1.0, 3.0, 5))
+    >>> for level in (0.2, 0.4):
+    ...     accumulate(stats, np.full((2, 3, 3), level, np.float32), None)
+    >>> mean, std = global_moments(stats)
+    >>> mean.round(6).tolist(), std.round(6).tolist()
+    ([0.3, 0.3, 0.3], [0.1, 0.1, 0.1])
     """
     if not isinstance(stats, SurveyStats):
         raise SeacolourError(f"stats must be a SurveyStats, got {type(stats).__name__}")
@@ -636,8 +666,21 @@ def pixel_moments(stats: SurveyStats, min_count: int = 2) -> tuple[np.ndarray, n
     -------
     mean, std : numpy.ndarray
         ``(H, W, 3)`` float64 each.
+
+    Examples
+    --------
+    Two 1x2 images, the second twice as bright; the left pixel (vignetted) is always the
+    darker, and each pixel gets its own mean and spread over the images:
+
+    >>> stats = SurveyStats.empty(1, 2, np.linspace(1.0, 3.0, 5))
+    >>> for gain in (1.0, 2.0):
+    ...     image = gain * np.array([[[0.1] * 3, [0.3] * 3]], np.float32)
+    ...     accumulate(stats, image, None)
+    >>> mean, std = pixel_moments(stats)
+    >>> mean.shape, mean[0, :, 0].round(6).tolist(), std[0, :, 0].round(6).tolist()
+    ((1, 2, 3), [0.15, 0.45], [0.05, 0.15])
     """
-    min_count = _check_positive_int("min_count", min_count)
+    min_count = check_positive_int("min_count", min_count)
     g_mean, g_std = global_moments(stats)
     mean, std = _mean_std(stats.pixel_count, stats.pixel_sum, stats.pixel_sumsq)
     few = stats.pixel_count < min_count
@@ -698,10 +741,10 @@ class OutlierPrior:
     hist_bin: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
-        self.height = _check_positive_int("height", self.height)
-        self.width = _check_positive_int("width", self.width)
-        self.region = _check_positive_int("region", self.region)
-        self.stride = _check_positive_int("stride", self.stride)
+        self.height = check_positive_int("height", self.height)
+        self.width = check_positive_int("width", self.width)
+        self.region = check_positive_int("region", self.region)
+        self.stride = check_positive_int("stride", self.stride)
         self.edges = _check_edges(self.edges)
         if isinstance(self.n_images, bool) or not isinstance(self.n_images, (int, np.integer)) \
                 or self.n_images < 0:
@@ -734,9 +777,9 @@ class OutlierPrior:
         regions : int, optional
             Regions along the image's longer side (see :data:`PRIOR_REGIONS`).
         """
-        regions = _check_positive_int("regions", regions)
-        region = _region_size(_check_positive_int("height", height),
-                              _check_positive_int("width", width), regions)
+        regions = check_positive_int("regions", regions)
+        region = _region_size(check_positive_int("height", height),
+                              check_positive_int("width", width), regions)
         # About 8 x 8 samples per region and image.
         return cls(height=height, width=width, edges=edges, region=region,
                    stride=max(1, round(region / 8)))
@@ -890,9 +933,9 @@ class OutlierBounds:
     token: str = field(init=False)
 
     def __post_init__(self) -> None:
-        self.height = _check_positive_int("height", self.height)
-        self.width = _check_positive_int("width", self.width)
-        self.region = _check_positive_int("region", self.region)
+        self.height = check_positive_int("height", self.height)
+        self.width = check_positive_int("width", self.width)
+        self.region = check_positive_int("region", self.region)
         self.edges = _check_edges(self.edges)
         ry, rx = _cells(self.height, self.region), _cells(self.width, self.region)
         shapes = {"pixel_lo": (ry, rx, 3), "pixel_hi": (ry, rx, 3),

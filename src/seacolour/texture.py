@@ -7,12 +7,12 @@ those models for any image set of a survey (the raw images or a correction's out
 
 Per surface point (a mesh vertex, or a texel of a texture atlas):
 
-* **Visibility** is that of :func:`seacolour.evaluate.visible_points`: the point projects into
-  the frame and the view's range map agrees with its distance within 2%, which rejects
-  occluded points. :class:`ViewCuller` only skips, per view, the spatial tiles of points that
-  cannot pass that test (outside the view cone or the range map's span of ranges); what it
-  returns equals ``visible_points`` on all points.
-* **Sampling** is :func:`seacolour.evaluate.sample_bilinear` at the projected position; for
+* **Visibility** is that of :func:`seacolour.geometry.visible_points`: the point projects
+  into the frame and the view's range map agrees with its distance within 2%, which rejects
+  occluded points. :class:`~seacolour.geometry.ViewCuller` only skips, per view, the spatial
+  tiles of points that cannot pass that test (outside the view cone or the range map's span
+  of ranges); what it returns equals ``visible_points`` on all points.
+* **Sampling** is :func:`seacolour.geometry.sample_bilinear` at the projected position; for
   texturing, a sample also needs all four of its bilinear source pixels to see the point's
   surface (range within 3x the tolerance), so that rims, holes and occlusion edges do not
   mix the background into the texture.
@@ -61,30 +61,33 @@ corrections stay comparable. All files are written atomically.
 from __future__ import annotations
 
 import io
-import logging
 import math
 import os
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from seacolour.errors import SeacolourError
-from seacolour.evaluate import (
+from seacolour.geometry import (
     RANGE_TOLERANCE,
-    bilinear_corners,
+    ImageLoader,
+    ViewCuller,
+    clean_footprint,
+    rasterise_texels,
     sample_bilinear,
-    visible_points,
+    surface_area,
+    vertex_normals,
+    visible_samples,
 )
+from seacolour.guard import check_output_folder, check_outputs, output_lock
 from seacolour.progress import Progress
 from seacolour.scheduler import Scheduler, job_chunks
-from seacolour.sfm.mesh import check_mesh
+from seacolour.sfm.mesh import check_mesh, read_mesh
 from seacolour.sfm.model import View
-from seacolour.survey.contract import Survey
+from seacolour.survey.images import SurveyImages
 from seacolour.survey.io import ImageOptions, SurveyError, write_bytes_atomic
-
-log = logging.getLogger(__name__)
 
 DEFAULT_MAX_VIEWS = 8
 """Best-weighted views kept per surface point for the robust average."""
@@ -92,14 +95,10 @@ MAX_TEXTURE_SIZE = 2048
 """Default cap on the atlas side in texels (automatic sizing)."""
 SUFFIXES = (".ply", ".obj", ".glb")
 
-ImageLoader = Callable[[View], "tuple[np.ndarray, np.ndarray] | None"]
-"""``loader(view)`` returns ``(image (H, W, 3), ranges (H, W))`` or ``None`` to skip it."""
-
 _MAD_SIGMAS = 3.0 * 1.4826  # 3 robust standard deviations, in units of the MAD
 _REL_FLOOR = 0.10
 _ABS_FLOOR = 0.01
 _CHUNK = 1 << 18  # points per chunk of the final reduction
-_TILE_POINTS = 512  # mean points per culling tile
 _ATLAS_BLOCK_FACES = 4000  # faces per xatlas sub-mesh (chart growing is superlinear)
 _ATLAS_CHART_FACES = 1000  # a chart's area is capped at that of this many average faces
 _ATLAS_FILL = 0.5  # typical atlas utilisation, for choosing the texel density
@@ -110,224 +109,15 @@ __all__ = [
     "SUFFIXES",
     "Atlas",
     "SurfaceColours",
-    "SurveyImages",
     "TextureResult",
-    "ViewCuller",
     "build_atlas",
     "point_colours",
     "texture_model",
     "texture_survey",
     "vertex_colours",
-    "visible_samples",
-    "vertex_normals",
 ]
-
-
-# --------------------------------------------------------------------------------------------
-# Geometry helpers
-# --------------------------------------------------------------------------------------------
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (zero for vertices of no or degenerate faces).
-
-    Parameters
-    ----------
-    vertices : numpy.ndarray
-        ``(V, 3)`` positions.
-    faces : numpy.ndarray
-        ``(F, 3)`` vertex indices.
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(V, 3)`` float32.
-    """
-    vertices, faces = check_mesh(vertices, faces)
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
-    # The unnormalised cross product is twice the face area times its normal: summing it
-    # weights each face by its area. bincount is far faster than np.add.at on millions.
-    cross = np.cross(b - a, c - a)
-    normals = np.empty((len(vertices), 3))
-    flat = faces.ravel()
-    for k in range(3):
-        normals[:, k] = np.bincount(flat, weights=np.repeat(cross[:, k], 3),
-                                    minlength=len(vertices))
-    norm = np.linalg.norm(normals, axis=1, keepdims=True)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        normals = np.where(norm > 0, normals / norm, 0.0)
-    return normals.astype(np.float32)
-
-
-def _surface_area(vertices: np.ndarray, faces: np.ndarray) -> float:
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
-    return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
-
-
-# --------------------------------------------------------------------------------------------
-# Visibility with spatial culling
-# --------------------------------------------------------------------------------------------
-
-def visible_samples(views: Sequence[View], image_loader: ImageLoader, culler: ViewCuller,
-                    progress: Progress | None = None) -> Iterator[tuple]:
-    """Stream the views: ``(view, image, ranges, index, uv)`` of the points each one sees.
-
-    Views the loader returns None for are skipped; ``progress(done, len(views))`` is called
-    after each view (after the caller has used what was yielded for it).
-    """
-    views = list(views)
-    for done, view in enumerate(views, start=1):
-        loaded = image_loader(view)
-        if loaded is not None:
-            image, ranges = loaded
-            image = np.asarray(image)
-            expected = (view.camera.height, view.camera.width, 3)
-            if image.shape != expected:
-                raise SeacolourError(f"image of {view.name} must have shape {expected}, "
-                                     f"got {image.shape}")
-            index, uv = culler.visible(view, ranges)
-            yield view, image, ranges, index, uv
-        if progress is not None:
-            progress(done, len(views))
-
-
-class ViewCuller:
-    """:func:`~seacolour.evaluate.visible_points` for many points and views, with culling.
-
-    The points are grouped once into spatial tiles (a regular voxel grid, about 512 points per
-    tile); per view, only the tiles whose bounding sphere meets the camera's view cone and
-    the span of ranges in its range map are handed to ``visible_points``. A survey image sees
-    a small part of the surface, so this saves most of the projection work; the result is
-    exactly that of ``visible_points`` on all points (culling is conservative).
-
-    Parameters
-    ----------
-    points : numpy.ndarray
-        ``(N, 3)`` world positions.
-    tolerance : float
-        Relative range agreement for visibility (default 2%).
-    """
-
-    def __init__(self, points: np.ndarray, tolerance: float = RANGE_TOLERANCE) -> None:
-        points = np.asarray(points, dtype=np.float64)
-        if points.ndim != 2 or points.shape[1] != 3 or not np.isfinite(points).all():
-            raise SeacolourError(f"points must be a finite (N, 3) array, got shape {points.shape}")
-        if not tolerance > 0:
-            raise SeacolourError(f"tolerance must be positive, got {tolerance!r}")
-        self.tolerance = float(tolerance)
-        self.n_points = len(points)
-        if not len(points):
-            self._order = np.zeros(0, np.int64)
-            self._points = points
-            self._starts = np.zeros(1, np.int64)
-            self._centres = np.zeros((0, 3))
-            self._radii = np.zeros(0)
-            return
-        lo, hi = points.min(axis=0), points.max(axis=0)
-        extent = np.maximum(hi - lo, 1e-12)
-        tiles = max(1.0, len(points) / _TILE_POINTS)
-        # Survey surfaces are 2.5D: size the cells on the two largest extents.
-        big = np.sort(extent)[-2:]
-        cell = max(math.sqrt(big[0] * big[1] / tiles), float(extent.max()) / 4096.0)
-        ijk = np.minimum(((points - lo) / cell).astype(np.int64), 1 << 20)
-        key = (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
-        order = np.argsort(key, kind="stable")
-        key = key[order]
-        starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-        self._order = order
-        self._points = points[order]
-        self._starts = np.r_[starts, len(points)].astype(np.int64)
-        sizes = np.diff(self._starts)
-        tile = np.repeat(np.arange(len(sizes)), sizes)
-        centres = np.empty((len(sizes), 3))
-        for k in range(3):
-            centres[:, k] = np.bincount(tile, weights=self._points[:, k]) / sizes
-        dist = np.linalg.norm(self._points - centres[tile], axis=1)
-        radii = np.zeros(len(sizes))
-        np.maximum.at(radii, tile, dist)
-        self._centres = centres
-        self._radii = radii * (1.0 + 1e-9) + 1e-12
-        self._half_angle: dict = {}
-
-    @property
-    def n_tiles(self) -> int:
-        return len(self._radii)
-
-    def _cone(self, view: View) -> float:
-        """Half-angle of a cone around the optical axis that holds every pixel's ray."""
-        cam = view.camera
-        cached = self._half_angle.get(cam)
-        if cached is not None:
-            return cached
-        n = 16
-        edge = np.linspace(0.0, 1.0, n + 1)
-        border = np.concatenate([
-            np.column_stack([edge * cam.width, np.zeros(n + 1)]),
-            np.column_stack([edge * cam.width, np.full(n + 1, float(cam.height))]),
-            np.column_stack([np.zeros(n + 1), edge * cam.height]),
-            np.column_stack([np.full(n + 1, float(cam.width)), edge * cam.height])])
-        try:
-            xy = cam.cam_from_img(border)
-            angle = float(np.max(np.arctan(np.hypot(xy[:, 0], xy[:, 1]))))
-        except Exception:  # a camera model pycolmap cannot invert: do not cull by angle
-            angle = math.pi
-        # A degree of slack; wide or odd lenses (or NaN) switch the angle test off.
-        angle = angle + math.radians(1.0) if np.isfinite(angle) else math.pi
-        if angle >= math.radians(85.0):
-            angle = math.pi
-        self._half_angle[cam] = angle
-        return angle
-
-    def candidates(self, view: View, ranges: np.ndarray) -> np.ndarray:
-        """Indices (into the tile-sorted points) that may be visible in ``view``."""
-        if not self.n_tiles:
-            return np.zeros(0, np.int64)
-        with np.errstate(invalid="ignore"):
-            known = ranges[np.isfinite(ranges) & (ranges > 0)]
-        if not known.size:
-            return np.zeros(0, np.int64)
-        near = float(known.min()) * (1.0 - self.tolerance)
-        far = float(known.max()) * (1.0 + self.tolerance)
-        cam = view.to_camera(self._centres)
-        dist = np.linalg.norm(cam, axis=1)
-        r = self._radii
-        keep = (dist + r >= near) & (dist - r <= far)
-        alpha = self._cone(view)
-        if alpha < math.pi:
-            inside = dist <= r
-            with np.errstate(invalid="ignore", divide="ignore"):
-                theta = np.arccos(np.clip(cam[:, 2] / dist, -1.0, 1.0))
-                spread = np.arcsin(np.clip(r / dist, 0.0, 1.0))
-            keep &= inside | (theta - spread <= alpha)
-        tiles = np.flatnonzero(keep)
-        if not len(tiles):
-            return np.zeros(0, np.int64)
-        starts = self._starts[tiles]
-        sizes = self._starts[tiles + 1] - starts
-        # Concatenated aranges of the kept tiles, without a Python loop.
-        offsets = np.repeat(starts - np.r_[0, np.cumsum(sizes)[:-1]], sizes)
-        return np.arange(int(sizes.sum()), dtype=np.int64) + offsets
-
-    def visible(self, view: View, ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The points ``view`` sees, as :func:`~seacolour.evaluate.visible_points` gives them.
-
-        Returns
-        -------
-        index : numpy.ndarray
-            ``(K,)`` int64 indices into the points given to the constructor, ascending.
-        uv : numpy.ndarray
-            ``(K, 2)`` pixel coordinates.
-        """
-        ranges = np.asarray(ranges)
-        shape = (view.camera.height, view.camera.width)
-        if ranges.shape != shape:
-            raise SeacolourError(f"ranges must have the camera's shape {shape}, got {ranges.shape}")
-        cand = self.candidates(view, ranges)
-        if not len(cand):
-            return np.zeros(0, np.int64), np.zeros((0, 2))
-        local, uv = visible_points(self._points[cand], view, ranges, self.tolerance)
-        index = self._order[cand[local]]
-        ascending = np.argsort(index, kind="stable")
-        return index[ascending], uv[ascending]
+# Moved to seacolour.geometry (ImageLoader, ViewCuller, vertex_normals, visible_samples) and
+# seacolour.survey.images (SurveyImages) (#15): still importable from here.
 
 
 # --------------------------------------------------------------------------------------------
@@ -443,25 +233,6 @@ def _robust_mean(weights: np.ndarray, colours16: np.ndarray) -> np.ndarray:
     return out
 
 
-def _clean_footprint(ranges: np.ndarray, uv: np.ndarray, distance: np.ndarray,
-                     tolerance: float) -> np.ndarray:
-    """Samples whose four bilinear source pixels all see the point's surface.
-
-    ``visible_points`` tests the nearest pixel only; at the rim of the mesh, at holes and at
-    occlusion edges, bilinear sampling would still mix in pixels of the background (or of
-    nothing), which darkens rims and smears silhouettes into the texture. The neighbours may
-    disagree by up to 3x the tolerance, which keeps oblique views of steep faces.
-    """
-    x0, y0, x1, y1, _, _ = bilinear_corners(np.asarray(uv, dtype=np.float64).reshape(-1, 2),
-                                            *ranges.shape)
-    slack = 3.0 * tolerance * distance
-    ok = np.ones(len(uv), bool)
-    with np.errstate(invalid="ignore"):  # NaN (unknown) compares False: rejected
-        for rows, cols in ((y0, x0), (y0, x1), (y1, x0), (y1, x1)):
-            ok &= np.abs(ranges[rows, cols] - distance) <= slack
-    return ok
-
-
 def _check_max_views(max_views: int) -> int:
     if isinstance(max_views, bool) or not isinstance(max_views, (int, np.integer)) \
             or not 1 <= max_views <= 255:
@@ -536,7 +307,7 @@ def _colour_job(views: Sequence[View], points: np.ndarray, normals: np.ndarray |
     for view, image, ranges, index, uv in visible_samples(views, image_loader, culler):
         ray = points[index] - view.centre
         dist = np.linalg.norm(ray, axis=1)
-        clean = _clean_footprint(np.asarray(ranges), uv, dist, tolerance)
+        clean = clean_footprint(np.asarray(ranges), uv, dist, tolerance)
         index, uv, ray, dist = index[clean], uv[clean], ray[clean], dist[clean]
         if len(index):
             weight = 1.0 / (dist * dist)
@@ -650,50 +421,6 @@ class Atlas:
         return flat, points, face
 
 
-_RASTER: dict = {}
-
-
-def _raster_kernel():
-    """The numba texel rasteriser, compiled (or loaded from numba's cache) on first use."""
-    if _RASTER:
-        return _RASTER["kernel"]
-    import numba
-
-    @numba.njit(cache=True, nogil=True)
-    def rasterise(uv, faces, face_out, bary_out):  # pragma: no cover - jitted
-        # every texel whose centre lies in a face's UV triangle gets that face and the
-        # centre's barycentric coordinates
-        height, width = face_out.shape
-        for f in range(faces.shape[0]):
-            i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
-            x0, y0 = uv[i0, 0], uv[i0, 1]
-            x1, y1 = uv[i1, 0], uv[i1, 1]
-            x2, y2 = uv[i2, 0], uv[i2, 1]
-            det = (y1 - y2) * (x0 - x2) + (x2 - x1) * (y0 - y2)
-            if abs(det) < 1e-12:
-                continue
-            eps = -1e-7
-            c0 = max(int(np.floor(min(x0, x1, x2) - 0.5)), 0)
-            c1 = min(int(np.ceil(max(x0, x1, x2) - 0.5)), width - 1)
-            r0 = max(int(np.floor(min(y0, y1, y2) - 0.5)), 0)
-            r1 = min(int(np.ceil(max(y0, y1, y2) - 0.5)), height - 1)
-            for i in range(r0, r1 + 1):
-                y = i + 0.5
-                for j in range(c0, c1 + 1):
-                    x = j + 0.5
-                    w0 = ((y1 - y2) * (x - x2) + (x2 - x1) * (y - y2)) / det
-                    w1 = ((y2 - y0) * (x - x2) + (x0 - x2) * (y - y2)) / det
-                    w2 = 1.0 - w0 - w1
-                    if w0 >= eps and w1 >= eps and w2 >= eps:
-                        face_out[i, j] = f
-                        bary_out[i, j, 0] = w0
-                        bary_out[i, j, 1] = w1
-                        bary_out[i, j, 2] = w2
-
-    _RASTER["kernel"] = rasterise
-    return rasterise
-
-
 def build_atlas(vertices: np.ndarray, faces: np.ndarray, *, texels_per_unit: float
                 ) -> Atlas:
     """UV-unwrap a mesh with xatlas and rasterise its texels.
@@ -723,7 +450,7 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, *, texels_per_unit: flo
     vertices, faces = check_mesh(vertices, faces)
     if not texels_per_unit > 0 or not math.isfinite(texels_per_unit):
         raise SeacolourError(f"texels_per_unit must be positive, got {texels_per_unit!r}")
-    area = _surface_area(vertices, faces)
+    area = surface_area(vertices, faces)
     if not area > 0:
         raise SeacolourError("faces: the mesh has zero surface area")
     centroid = vertices[faces].mean(axis=1)
@@ -779,7 +506,7 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, *, texels_per_unit: flo
     uv = np.concatenate(uvs) * [width, height]
     texel_face = np.full((height, width), -1, np.int32)
     texel_bary = np.zeros((height, width, 3), np.float32)
-    _raster_kernel()(uv, out_faces, texel_face, texel_bary)
+    rasterise_texels(uv, out_faces, texel_face, texel_bary)
     return Atlas(vertices[source], out_faces, source, uv, width, height, texel_face,
                  texel_bary)
 
@@ -922,108 +649,6 @@ def check_new_files(paths: Sequence[Path], overwrite: bool) -> None:
             raise SeacolourError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
 
 
-@dataclass(eq=False)
-class SurveyImages:
-    """An image set of a survey matched to its SfM views and range maps.
-
-    Use :meth:`open`. ``views`` are the views with both an image in the set and a range map
-    in the survey (visibility needs it), in model order.
-
-    Attributes
-    ----------
-    survey : Survey
-    images_dir : Path
-    views : list of View
-    images : dict of str to Path
-        Stem -> image file.
-    ranges : dict of str to Path
-        Stem -> range map.
-    options : ImageOptions or None
-    strict : bool
-        When False (default), a view whose image or range map cannot be decoded is skipped
-        (the loader returns None) with a warning naming the file.
-    """
-
-    survey: Survey
-    images_dir: Path
-    views: list[View]
-    images: dict[str, Path]
-    ranges: dict[str, Path]
-    options: ImageOptions | None = None
-    strict: bool = False
-
-    @classmethod
-    def open(cls, survey_root: str | os.PathLike, images_dir: str | os.PathLike,
-             options: ImageOptions | None = None, strict: bool = False) -> SurveyImages:
-        """Match ``images_dir/<stem>.*`` to the views of the survey's SfM model.
-
-        Raises
-        ------
-        SurveyError
-            No SfM model, a missing ``images_dir``, or no view with an image and a range map.
-        """
-        from seacolour.sfm.model import read_model
-        from seacolour.survey.contract import discover_survey, files_by_stem
-        from seacolour.survey.io import IMAGE_SUFFIXES
-
-        survey = discover_survey(survey_root)
-        if survey.sfm is None:
-            raise SurveyError(f"{survey.root / 'sfm'}: no COLMAP model (images.txt or "
-                              "images.bin); texturing needs the camera poses")
-        images_dir = Path(images_dir)
-        if not images_dir.is_dir():
-            raise SurveyError(f"{images_dir}: images folder does not exist")
-        images = files_by_stem(images_dir, IMAGE_SUFFIXES)[0]
-        if not images:
-            raise SurveyError(f"{images_dir}: no images ({', '.join(IMAGE_SUFFIXES)})")
-        ranges = {item.stem: item.range for item in survey.items if item.range is not None}
-        views = [view for view in read_model(survey.sfm) if view.stem in images]
-        if not views:
-            raise SurveyError(f"{images_dir}: no image matches a view of the SfM model in "
-                              f"{survey.sfm} (expected <stem>{'|'.join(IMAGE_SUFFIXES)})")
-        views = [view for view in views if view.stem in ranges]
-        if not views:
-            raise SurveyError(f"{survey.root / 'ranges'}: no range map for any image of "
-                              f"{images_dir}; run `seacolour ranges` first")
-        return cls(survey, images_dir, views, images, ranges, options, strict)
-
-    def load_ranges(self, view: View) -> np.ndarray:
-        """The view's range map, checked against its camera."""
-        from seacolour.survey.io import read_range
-
-        shape = (view.camera.height, view.camera.width)
-        path = self.ranges[view.stem]
-        ranges = read_range(path)
-        if ranges.shape != shape:
-            raise SurveyError(f"{path}: range map is {ranges.shape[1]}x{ranges.shape[0]} but "
-                              f"its camera is {shape[1]}x{shape[0]}")
-        return ranges
-
-    def load_image(self, view: View) -> np.ndarray:
-        """The view's image (linear RGB in [0, 1]), checked against its camera."""
-        from seacolour.survey.io import read_image
-
-        shape = (view.camera.height, view.camera.width)
-        path = self.images[view.stem]
-        image = read_image(path, self.options)
-        if image.shape[:2] != shape:
-            raise SurveyError(f"{path}: image is {image.shape[1]}x{image.shape[0]} but its "
-                              f"camera is {shape[1]}x{shape[0]}")
-        return image
-
-    def __call__(self, view: View) -> tuple[np.ndarray, np.ndarray] | None:
-        """The :data:`ImageLoader` of the set: ``(image, ranges)``, or None to skip an
-        unreadable view (unless ``strict``)."""
-        from seacolour.survey.io import UnreadableFileError
-
-        try:
-            return self.load_image(view), self.load_ranges(view)
-        except UnreadableFileError as exc:
-            if self.strict:
-                raise
-            log.warning("texture: skipped an unreadable file: %s", exc)
-            return None
-
 
 def _texels_per_unit(views: Sequence[View], loader_ranges: Callable[[View], np.ndarray],
                      area: float, texture_size: int | None) -> float:
@@ -1113,8 +738,6 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
         An unsupported suffix, bad parameters, or an output file that exists (without
         ``overwrite``).
     """
-    from seacolour.sfm.mesh import read_mesh
-
     out = Path(out)
     files = _output_files(out)
     max_views = _check_max_views(max_views)
@@ -1132,8 +755,6 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
         raise SurveyError(f"{image_set.survey.root}: no mesh.ply or mesh.obj; pass a mesh "
                           "to texture")
     # Never over the survey's inputs (its mesh.ply above all), the images or the mesh read.
-    from seacolour.guard import check_output_folder, check_outputs, output_lock
-
     check_output_folder(out.parent)
     check_outputs(files, image_set.survey, inputs=[images_dir, mesh_path],
                   what="a textured model")
@@ -1142,7 +763,7 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
     with output_lock(out.parent, "texture"):
         check_new_files(files, overwrite)
         vertices, faces = read_mesh(mesh_path)
-        area = _surface_area(vertices, faces)
+        area = surface_area(vertices, faces)
         if not area > 0:
             raise SurveyError(f"{mesh_path}: mesh has zero surface area")
 

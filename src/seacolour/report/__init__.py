@@ -34,9 +34,22 @@ from urllib.parse import quote
 import numpy as np
 
 import seacolour
+from seacolour.checks import check_new_file
+from seacolour.consistency import later_pairs
 from seacolour.errors import SeacolourError
 from seacolour.guard import check_output, check_output_folder
+from seacolour.journal import read_skipped
+from seacolour.layout import (
+    REPORT_DIR,
+    REPORT_NAME,
+    RunLayout,
+    SurveyLayout,
+    correct_journal,
+)
+from seacolour.model import load_model, model_summary
+from seacolour.modes import MODES
 from seacolour.report.mesh import MAX_TRIANGLES, ViewMesh, load_view_mesh, mesh_script
+from seacolour.sfm.model import read_model
 from seacolour.survey.contract import files_by_stem
 from seacolour.survey.io import (
     IMAGE_SUFFIXES,
@@ -50,13 +63,9 @@ from seacolour.survey.io import (
 
 __all__ = ["MAX_TRIANGLES", "REPORT_DIR", "write_report"]
 
-REPORT_DIR = "report"
-"""Default report folder inside the run folder."""
-
+# REPORT_DIR (the default report folder in the run folder) and what a report reads from its
+# run folder and never writes over (RunLayout.inputs) are the run folder's layout's.
 STATIC_FILES = ("report.css", "report.js", "viewer.js")
-#: What a report reads from its run folder: it never writes into (or over) these.
-RUN_INPUTS = ("images", "compare", "model.npz", "metrics.json", "plots", "consistency",
-              "texture")
 KNOWN_PLOTS = {
     "pixel_fits": "Intensity against range at a few pixels over all images, with the model's "
                   "curve μ(d) = a*·exp(−b·d) + c and μ ± 3σ (Eq. 21-22), or the per-pixel "
@@ -68,13 +77,8 @@ KNOWN_PLOTS = {
     "exposure": "The exposure found per image (EXIF or SfM correspondences); every image is "
                 "divided by its own before any correction.",
 }
-SET_LABELS = {
-    "raw": "raw images",
-    "none": "exposure normalisation only",
-    "greyworld": "per-channel grey world (Eq. 8-14)",
-    "pixel": "per-pixel grey world (Eq. 15-17)",
-    "attenuation": "per pixel and range (Eq. 18-22)",
-}
+#: Image set -> its caption: the raw images, or each correction mode's own label.
+SET_LABELS = {"raw": "raw images", **{name: mode.label for name, mode in MODES.items()}}
 CHANNELS = ("R", "G", "B")
 EXAMPLES = 3
 DISPLAY_WIDTH = 960
@@ -149,14 +153,14 @@ def _survey_root(survey: str | os.PathLike | None, model_survey: dict) -> tuple[
     """The survey folder and, when there is none, why."""
     if survey is not None:
         root = Path(survey)
-        if not (root / "images").is_dir():
+        if not SurveyLayout(root).images.is_dir():
             raise SurveyError(f"{root}: not a survey folder (no images/)")
         return root, ""
     recorded = model_survey.get("root")
     if not recorded:
         return None, "the model does not record its survey folder; pass <code>survey</code>"
     root = Path(recorded)
-    if not (root / "images").is_dir():
+    if not SurveyLayout(root).images.is_dir():
         return None, (f"the model's survey folder <code>{_e(root)}</code> is not there any more; "
                       "pass <code>survey</code>")
     return root, ""
@@ -279,7 +283,7 @@ def _copy_pngs(files: Iterable[Path], dest: str, page: _Page, captions: dict[str
 
 
 def _plots(run_dir: Path, page: _Page) -> str:
-    folder = run_dir / "plots"
+    folder = RunLayout(run_dir).plots
     found = sorted(folder.glob("*.png")) if folder.is_dir() else []
     order = {name: i for i, name in enumerate(KNOWN_PLOTS)}
     found.sort(key=lambda p: (order.get(p.stem, len(order)), p.name))
@@ -313,8 +317,6 @@ def _flatten(obj: object, prefix: str = "") -> list[tuple[str, str]]:
 def _regions_table(regions: object) -> str:
     """consistency.json's ``regions``: per region size, the fraction of regions where each
     set is lower than each set listed before it (variance / relative variance)."""
-    from seacolour.consistency import later_pairs
-
     if not isinstance(regions, list) or not regions or not all(
             isinstance(r, dict) and isinstance(r.get("lower_than"), dict) for r in regions):
         return ""
@@ -343,7 +345,7 @@ def _regions_table(regions: object) -> str:
 
 
 def _consistency(run_dir: Path, page: _Page) -> str:
-    folder = run_dir / "consistency"
+    folder = RunLayout(run_dir).consistency
     if not folder.is_dir():
         return _note(f"No consistency maps: <code>{_e(folder)}</code> does not exist "
                      "(the consistency stage has not run).")
@@ -464,11 +466,8 @@ def _fit_diagnostics(summary: dict, model_path: Path) -> str:
                      f"{_fmt(survey['images_used'])} of {_fmt(survey['images'])}"))
     parts = [f'<p class="lead">From <code>{_e(model_path.name)}</code> '
              "(<code>seacolour inspect</code> shows the same).</p>", _kv_table(rows, "fit")]
-    from seacolour.journal import read_skipped
-    from seacolour.pipeline import JOURNAL
-
     skipped = {"fit (statistics)": list(survey.get("skipped") or []),
-               "correct": read_skipped(model_path.parent / "images" / JOURNAL)}
+               "correct": read_skipped(correct_journal(RunLayout(model_path.parent).images))}
     skipped_rows = "\n".join(f'<li><b>{_e(stage)}</b>: {_e(message)}</li>'
                               for stage, messages in skipped.items() for message in messages)
     parts.append(_selection(summary))
@@ -560,8 +559,8 @@ def _examples(run_dir: Path, survey_root: Path | None, why: str, mode: str, n: i
         return _note("No examples asked for.")
     if survey_root is None:
         return _note(f"No before/after examples: {why}.")
-    raw_files = _by_stem(survey_root / "images")
-    corrected = _by_stem(run_dir / "images")
+    raw_files = _by_stem(SurveyLayout(survey_root).images)
+    corrected = _by_stem(RunLayout(run_dir).images)
     stems = sorted(set(raw_files) & set(corrected))
     if not stems:
         return _note(f"No before/after examples: no image of <code>{_e(run_dir / 'images')}"
@@ -620,24 +619,22 @@ def _examples(run_dir: Path, survey_root: Path | None, why: str, mode: str, n: i
 
 def _camera_centres(survey_root: Path | None) -> np.ndarray | None:
     """The survey's camera centres, if its SfM poses are readable."""
-    if survey_root is None or not (survey_root / "sfm").is_dir():
+    if survey_root is None or not SurveyLayout(survey_root).sfm.is_dir():
         return None
     try:
-        from seacolour.sfm.model import read_model
-
-        return np.array([view.centre for view in read_model(survey_root / "sfm")])
-    except (SurveyError, ImportError):
+        return np.array([view.centre for view in read_model(SurveyLayout(survey_root).sfm)])
+    except SurveyError:
         return None
 
 
 def _mesh_candidates(run_dir: Path, survey_root: Path | None) -> list[tuple[Path, str]]:
-    texture = run_dir / "texture"
+    texture = RunLayout(run_dir).texture_dir
     found = [(p, "the textured model") for p in
              (sorted(texture.glob("*.ply")) if texture.is_dir() else [])]
     if survey_root is not None:
-        for name in ("mesh.ply", "mesh.obj"):
-            if (survey_root / name).is_file():
-                found.append((survey_root / name, "the survey's mesh"))
+        for path in SurveyLayout(survey_root).meshes:
+            if path.is_file():
+                found.append((path, "the survey's mesh"))
                 break
     return found
 
@@ -645,8 +642,9 @@ def _mesh_candidates(run_dir: Path, survey_root: Path | None) -> list[tuple[Path
 def _viewer(run_dir: Path, survey_root: Path | None, max_triangles: int, page: _Page) -> str:
     notes = []
     candidates = _mesh_candidates(run_dir, survey_root)
-    if not (run_dir / "texture").is_dir():
-        notes.append(f"No textured model: <code>{_e(run_dir / 'texture')}</code> does not exist "
+    texture = RunLayout(run_dir).texture_dir
+    if not texture.is_dir():
+        notes.append(f"No textured model: <code>{_e(texture)}</code> does not exist "
                      "(the texture stage has not run).")
     mesh: ViewMesh | None = None
     what = ""
@@ -729,26 +727,24 @@ def write_report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None =
     SurveyError
         If ``survey`` is given and is not a survey folder.
     """
-    from seacolour.model import load_model, model_summary
-
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise SeacolourError(f"{run_dir}: run folder does not exist")
     out = check_output_folder(Path(out_dir) if out_dir is not None else run_dir / REPORT_DIR)
-    index = out / "index.html"
+    index = out / REPORT_NAME
     # Early, before any work: the files every report writes (the others are checked once
     # the page knows them, still before anything is written).
     _check_new([index, *(out / "assets" / name for name in STATIC_FILES)], overwrite)
     if max_triangles < 1:
         raise SeacolourError(f"max_triangles must be at least 1, got {max_triangles!r}")
-    metrics_path, model_path = run_dir / "metrics.json", run_dir / "model.npz"
+    metrics_path, model_path = RunLayout(run_dir).metrics, RunLayout(run_dir).model
     metrics = _read_metrics(metrics_path)
     if not model_path.is_file():
         raise SeacolourError(f"{model_path}: no model file; is {run_dir} a `seacolour run` folder?")
     summary = model_summary(load_model(model_path))
     survey_root, why = _survey_root(survey, summary.get("survey") or {})
     # Not into the run's own inputs (images, model, plots, ...) nor the survey's.
-    check_output(out, survey_root, inputs=[run_dir / name for name in RUN_INPUTS],
+    check_output(out, survey_root, inputs=RunLayout(run_dir).inputs,
                  what="a report")
     mode = str(summary.get("mode"))
     if command is None:
@@ -788,11 +784,8 @@ def write_report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None =
 
 def _check_new(paths: Iterable[Path], overwrite: bool) -> None:
     """Refuse (without ``overwrite``) to replace any file the report would write."""
-    if overwrite:
-        return
     for path in paths:
-        if path.exists():
-            raise SeacolourError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
+        check_new_file(path, overwrite)
 
 
 def _write(path: Path, data: bytes) -> Path:

@@ -34,7 +34,11 @@ from pathlib import Path
 import numpy as np
 
 from seacolour.errors import SeacolourError
+from seacolour.layout import SurveyLayout
 from seacolour.progress import Progress
+from seacolour.sfm.mesh import write_ply
+from seacolour.sfm.model import read_model, read_points
+from seacolour.survey.io import SurveyError
 
 log = logging.getLogger(__name__)
 
@@ -382,9 +386,6 @@ def model_geometry(sfm: str | os.PathLike, min_track: int = 2) -> SurveyGeometry
     SurveyError
         Unreadable model, or fewer than 3 points.
     """
-    from seacolour.sfm.model import read_model, read_points
-    from seacolour.survey.io import SurveyError
-
     views = read_model(sfm)
     sparse = read_points(sfm)
     xyz = sparse.xyz
@@ -448,16 +449,12 @@ def build_mesh(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | None 
     -------
     MeshResult
     """
-    from seacolour.sfm.mesh import write_ply
-    from seacolour.sfm.model import read_model, read_points
-    from seacolour.survey.io import SurveyError
-
     if method not in MESH_METHODS:
         raise SeacolourError(f"build_mesh method must be one of {', '.join(MESH_METHODS)}, "
                              f"got {method!r}")
     root = Path(survey_root)
-    sfm_dir = Path(sfm) if sfm is not None else root / "sfm"
-    path = Path(out) if out is not None else root / "mesh.ply"
+    sfm_dir = Path(sfm) if sfm is not None else SurveyLayout(root).sfm
+    path = Path(out) if out is not None else SurveyLayout(root).mesh
     if path.exists() and not overwrite:
         raise SeacolourError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
     views = read_model(sfm_dir)

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from seacolour.errors import SeacolourError
-from seacolour.survey.io import SurveyError, write_bytes_atomic
+from seacolour.survey.io import SurveyError, image_size, write_bytes_atomic
 
 
 @dataclass(frozen=True)
@@ -450,8 +450,6 @@ def check_camera_sizes(views: list[View], images: dict[str, Path],
     SurveyError
         Naming the first image file whose size is not its camera's.
     """
-    from seacolour.survey.io import image_size
-
     for view in views:
         path = images.get(view.stem)
         size = None if path is None else image_size(path)

@@ -70,9 +70,19 @@ from pathlib import Path
 import numpy as np
 
 from seacolour.errors import SeacolourError
+from seacolour.layout import SFM_DIR, SFM_JSON
 from seacolour.progress import Progress
-from seacolour.sfm.model import Camera
-from seacolour.survey.io import ImageOptions, SurveyError, write_bytes_atomic
+from seacolour.sfm import meshing
+from seacolour.sfm.model import Camera, read_model
+from seacolour.survey.contract import discover_survey
+from seacolour.survey.images import image_stem
+from seacolour.survey.io import (
+    ImageOptions,
+    SurveyError,
+    image_size,
+    read_image,
+    write_bytes_atomic,
+)
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +96,6 @@ RETRY_MAX_PAIRS = AUTO_EXHAUSTIVE_MAX * (AUTO_EXHAUSTIVE_MAX - 1) // 2
 _VERIFIED = (2, 3, 4, 5, 6, 8)  # calibrated, uncalibrated, planar, panoramic, both, multiple
 MODEL_FILES = tuple(f"{name}.{ext}" for name in ("cameras", "images", "points3D", "rigs",
                                                    "frames") for ext in ("txt", "bin"))
-SFM_JSON = "seacolour.json"
 # Left/right tokens of stereo image names, e.g. ACFR's ..._LC16.png / ..._RM16.png.
 STEREO_TOKENS = (("LC", "RM"), ("left", "right"), ("Left", "Right"), ("LEFT", "RIGHT"),
                  ("L", "R"), ("l", "r"))
@@ -163,8 +172,6 @@ def read_nav(path: str | os.PathLike) -> dict[str, np.ndarray]:
     SurveyError
         Unreadable file, a malformed line (named by number), or duplicate names.
     """
-    from seacolour.ranges import image_stem
-
     path = Path(path)
     try:
         text = path.read_text()
@@ -243,8 +250,6 @@ def similarity_transform(src: np.ndarray, dst: np.ndarray, *, allow_reflection: 
 
 def stereo_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
     """Left/right image pairs among ``names`` by their stems (see :class:`BaselineScale`)."""
-    from seacolour.ranges import image_stem
-
     by_stem = {image_stem(n): n for n in names}
     pairs = []
     for stem, name in sorted(by_stem.items()):
@@ -339,7 +344,6 @@ def write_feature_images(survey, folder: Path, *, options: ImageOptions | None =
 
     import cv2
 
-    from seacolour.survey.io import read_image
 
     folder.mkdir(parents=True, exist_ok=True)
 
@@ -380,8 +384,6 @@ def _intrinsics(intrinsics, camera_model: str, size: tuple[int, int]) -> Camera 
     if isinstance(intrinsics, Camera):
         camera = intrinsics
     elif isinstance(intrinsics, (str, os.PathLike)):
-        from seacolour.sfm.model import read_model
-
         camera = read_model(intrinsics)[0].camera
     else:
         try:
@@ -427,15 +429,11 @@ def _n_params(model: str) -> int:
 
 
 def _survey_images(survey) -> tuple[list[str], tuple[int, int]]:
-    from seacolour.survey.io import image_size
-
     names = [item.image.name for item in survey.items]
     sizes: dict[tuple[int, int], str] = {}
     for item in survey.items:
         size = image_size(item.image)
         if size is None:
-            from seacolour.survey.io import read_image
-
             h, w = read_image(item.image).shape[:2]
             size = (w, h)
         sizes.setdefault(size, item.image.name)
@@ -655,7 +653,6 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "auto",
     """
     import pycolmap
 
-    from seacolour.survey.contract import discover_survey
 
     survey = discover_survey(survey_root)
     if matcher not in MATCHERS:
@@ -676,16 +673,15 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "auto",
             raise SeacolourError(f"{name} must be an integer >= {low}, got {value!r}")
     if not 0 <= float(min_registered) <= 1:
         raise SeacolourError(f"min_registered must be in [0, 1], got {min_registered!r}")
-    from seacolour.sfm.meshing import MESH_METHODS
-
-    if mesh is not None and mesh != "auto" and mesh not in MESH_METHODS:
-        raise SeacolourError(f"mesh must be one of {', '.join(MESH_METHODS)} or None, got {mesh!r} "
+    if mesh is not None and mesh != "auto" and mesh not in meshing.MESH_METHODS:
+        raise SeacolourError(f"mesh must be one of {', '.join(meshing.MESH_METHODS)} or None, "
+                             f"got {mesh!r} "
                              "(or auto, the default: a heightfield for a downward survey)")
     if vocab_tree is not None and not Path(vocab_tree).is_file():
         # COLMAP aborts the whole process (not an exception) on a missing vocabulary tree.
         raise SeacolourError(f"{vocab_tree}: no such vocabulary tree file")
-    sfm_dir = survey.root / "sfm"
-    mesh_path = survey.root / "mesh.ply"
+    sfm_dir = survey.sfm_dir
+    mesh_path = survey.mesh_path
     if not overwrite:
         for path in [sfm_dir / f for f in MODEL_FILES] + ([mesh_path] if mesh else []):
             if path.exists():
@@ -704,8 +700,6 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "auto",
     refine = known is None if refine_intrinsics is None else bool(refine_intrinsics)
     nav = read_nav(scale_from.path) if isinstance(scale_from, NavScale) else None
     if isinstance(scale_from, BaselineScale):  # check the pairs before the long work
-        from seacolour.ranges import image_stem
-
         stems = {image_stem(n) for n in names}
         pairs = scale_from.pairs if scale_from.pairs is not None else stereo_pairs(names)
         unknown = [n for pair in pairs for n in pair if image_stem(n) not in stems]
@@ -720,7 +714,7 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "auto",
         if progress is not None:
             progress(stage, done, total)
 
-    work = survey.work_dir / "sfm"
+    work = survey.work_dir / SFM_DIR  # the reconstruction's scratch, beside the outputs
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
@@ -768,8 +762,6 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "auto",
         elif matcher == "exhaustive":
             pycolmap.match_exhaustive(database, matching_options=matching, device=device)
         else:
-            from seacolour.ranges import image_stem
-
             with_nav = [n for n in names if image_stem(n) in nav]
             if len(with_nav) < 2:
                 raise SurveyError(f"{scale_from.path}: positions for {len(with_nav)} of "
@@ -880,11 +872,9 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "auto",
                     tuple(float(p) for p in cam.params))
     geometry = None
     if mesh == "auto":
-        from seacolour.sfm.meshing import model_geometry
-
-        geometry = model_geometry(sfm_dir)
+        geometry = meshing.model_geometry(sfm_dir)
         log.info("%s", geometry.message)
-        mesh = geometry.method if geometry.method in MESH_METHODS else None
+        mesh = geometry.method if geometry.method in meshing.MESH_METHODS else None
         if mesh is None and mesh_path.exists():  # in the frame of the model just replaced
             mesh_path.unlink()
             log.info("removed %s (made for the replaced model)", mesh_path)
@@ -901,10 +891,8 @@ def run_sfm(survey_root: str | os.PathLike, *, matcher: str = "auto",
     write_bytes_atomic(sfm_dir / SFM_JSON, (json.dumps(meta, indent=2) + "\n").encode())
     written_mesh = None
     if mesh:
-        from seacolour.sfm.meshing import build_mesh
-
-        written_mesh = build_mesh(survey.root, sfm=sfm_dir, method=mesh, out=mesh_path,
-                                  overwrite=True).path
+        written_mesh = meshing.build_mesh(survey.root, sfm=sfm_dir, method=mesh,
+                                          out=mesh_path, overwrite=True).path
         report("write", 2, 2)
     else:
         report("write", 1, 1)
@@ -922,8 +910,6 @@ def _describe(scale_from: ScaleFrom) -> str:
 
 
 def _baseline_scale(rec, spec: BaselineScale) -> float:
-    from seacolour.ranges import image_stem
-
     centres = {image_stem(n): c for n, c in _centres(rec).items()}
     pairs = spec.pairs if spec.pairs is not None else stereo_pairs(sorted(centres))
     if not pairs:
@@ -945,8 +931,6 @@ def _baseline_scale(rec, spec: BaselineScale) -> float:
 
 def _nav_alignment(rec, nav: dict[str, np.ndarray], path: Path
                    ) -> tuple[float, np.ndarray, np.ndarray, float]:
-    from seacolour.ranges import image_stem
-
     centres = _centres(rec)
     common = [n for n in sorted(centres) if image_stem(n) in nav]
     if len(common) < 3:

@@ -37,8 +37,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from seacolour.errors import SeacolourError
-from seacolour.ranges import RayCaster
+from seacolour.geometry import RayCaster
 from seacolour.sfm.model import Camera, View
+from seacolour.simulate import _kernels
 from seacolour.simulate.params import BEAMS, SimulationParams
 from seacolour.simulate.terrain import Terrain
 
@@ -289,7 +290,7 @@ def sensor_counts(expected: np.ndarray, params: SimulationParams,
 class _Occluder:
     """Any-hit (shadow) queries on the terrain mesh with Embree.
 
-    A scene of its own because :class:`seacolour.ranges.RayCaster` only exposes first hits;
+    A scene of its own because :class:`seacolour.geometry.RayCaster` only exposes first hits;
     the same centroid shift keeps float32 precise.
     """
 
@@ -400,8 +401,6 @@ class Renderer:
         snow, each from a stream of its own (so turning one off leaves the others as they
         were) and apart from the sensor noise; without it they draw from ``rng``.
         """
-        from seacolour.simulate import _kernels
-
         params = self.params
         if effects_seed is None:
             sun_rng = exposure_rng = snow_rng = rng
@@ -474,8 +473,6 @@ class Renderer:
         """``(N, K)`` True where strobe k lights the point (no terrain in between)."""
         if self._occluder is None:
             return np.ones((len(points), len(strobes)), np.bool_)
-        from seacolour.simulate._kernels import shadow_rays
-
-        origins, dirs, length = shadow_rays(points, normals, hit, strobes, SHADOW_BIAS)
+        origins, dirs, length = _kernels.shadow_rays(points, normals, hit, strobes, SHADOW_BIAS)
         blocked = self._occluder.occluded(origins, dirs, length)
         return ~blocked.reshape(len(points), len(strobes))

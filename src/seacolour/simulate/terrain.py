@@ -15,6 +15,7 @@ from functools import cached_property
 import numpy as np
 
 from seacolour.errors import SeacolourError
+from seacolour.simulate._kernels import bilinear_rgb
 from seacolour.simulate.params import SimulationParams
 
 # Material colours (linear RGB, before the per-channel grey normalisation).
@@ -158,8 +159,6 @@ class Terrain:
 
     def albedo_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """True albedo ``(N, 3)`` float32 at world points ``(x, y)`` (1-D arrays)."""
-        from seacolour.simulate._kernels import bilinear_rgb
-
         x = np.ascontiguousarray(x, np.float64).ravel()
         y = np.ascontiguousarray(y, np.float64).ravel()
         out = np.empty((len(x), 3), np.float32)

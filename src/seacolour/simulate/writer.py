@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from seacolour.errors import SeacolourError
+from seacolour.geometry import RayCaster
 from seacolour.guard import OutputPathError, check_not_in_use
+from seacolour.layout import IMAGES_DIR, MESH_NAME, RANGES_DIR, SFM_DIR, SFM_JSON, SurveyLayout
 from seacolour.progress import track
-from seacolour.ranges import RayCaster
 from seacolour.sfm.mesh import write_ply
 from seacolour.sfm.model import Camera, View, write_colmap_text
-from seacolour.sfm.reconstruct import SFM_JSON
 from seacolour.simulate.params import PRESETS, SimulationParams
 from seacolour.simulate.render import (
     AUTO_EXPOSURE_RANGE,
@@ -117,8 +117,8 @@ def _check_args(out, preset, n_images, size, seed, progress) -> tuple[Path, Simu
 #: Written first into the survey and the truth folder: ``overwrite`` only deletes the
 #: outputs of a folder that holds it (a real survey has none).
 MARKER = "simulation.json"
-SURVEY_OUTPUTS = ("images", "ranges", "sfm", "mesh.ply", MARKER)
-TRUTH_OUTPUTS = ("albedo", "ranges", "params.json", "a.tif", "sfm", "mesh.ply", "snow",
+SURVEY_OUTPUTS = (IMAGES_DIR, RANGES_DIR, SFM_DIR, MESH_NAME, MARKER)
+TRUTH_OUTPUTS = ("albedo", RANGES_DIR, "params.json", "a.tif", SFM_DIR, MESH_NAME, "snow",
                  "exposure.json", "lighting.json", MARKER)
 
 
@@ -148,7 +148,7 @@ def _simulated(path: Path) -> bool:
     if (path / MARKER).is_file():
         return True
     try:
-        units = json.loads((path / "sfm" / SFM_JSON).read_text())
+        units = json.loads((SurveyLayout(path).sfm / SFM_JSON).read_text())
         if isinstance(units, dict) and units.get("source") == "seacolour simulate":
             return True
     except (OSError, ValueError):
@@ -330,12 +330,13 @@ def simulate_survey(out: str | os.PathLike, *, preset: str | SimulationParams = 
     # The simulated poses are metric: say so, as `seacolour sfm --scale-from` does.
     units = (json.dumps({"units": "metres", "source": "seacolour simulate"}, indent=2)
              + "\n").encode()
-    for folder, views in ((out / "sfm", survey_views), (truth / "sfm", scene.views)):
+    for folder, views in ((SurveyLayout(out).sfm, survey_views),
+                          (SurveyLayout(truth).sfm, scene.views)):
         write_colmap_text(folder, views, points[keep], colors[keep], tracks)
         write_bytes_atomic(folder / SFM_JSON, units)
-    _write_mesh(out / "mesh.ply", survey)
+    _write_mesh(SurveyLayout(out).mesh, survey)
     if survey is not scene.terrain:
-        _write_mesh(truth / "mesh.ply", scene.terrain)
+        _write_mesh(SurveyLayout(truth).mesh, scene.terrain)
     if renderer.a_map is not None:
         write_float_tiff(truth / "a.tif", renderer.a_map)
     stems = [view.stem for view in scene.views]
@@ -506,12 +507,13 @@ def _write_frame(out: Path, truth: Path, stem: str, frame: Frame, shift: int,
     # The stored 16-bit words are count << shift; write_image rounds value * 65535, which
     # reproduces them exactly from float32 value = word / 65535.
     words = (frame.counts.astype(np.uint32) << shift).astype(np.float32)
-    write_image(out / "images" / f"{stem}.png", words / np.float32(65535.0), "png16")
-    true_ranges = write_range(truth / "ranges" / f"{stem}.tif", frame.ranges)
+    survey, truths = SurveyLayout(out), SurveyLayout(truth)
+    write_image(survey.images / f"{stem}.png", words / np.float32(65535.0), "png16")
+    true_ranges = write_range(truths.ranges / f"{stem}.tif", frame.ranges)
     if write_ranges and survey_ranges is not None:
-        write_range(out / "ranges" / f"{stem}.tif", survey_ranges)
+        write_range(survey.ranges / f"{stem}.tif", survey_ranges)
     elif write_ranges:  # the same bytes: copying them is cheaper than compressing again
-        write_bytes_atomic(out / "ranges" / f"{stem}.tif", true_ranges.read_bytes())
+        write_bytes_atomic(survey.ranges / f"{stem}.tif", true_ranges.read_bytes())
     write_float_tiff(truth / "albedo" / f"{stem}.tif", frame.albedo)
     if frame.snow is not None:
         import cv2

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.layout import SurveyLayout
 from seacolour.survey.io import (
     IMAGE_SUFFIXES,
     RANGE_SUFFIXES,
@@ -66,8 +67,30 @@ class Survey:
     ignored: list[Path] = field(default_factory=list)
 
     @property
+    def layout(self) -> SurveyLayout:
+        """The paths of the survey folder, whether or not they exist."""
+        return SurveyLayout(self.root)
+
+    @property
     def images_dir(self) -> Path:
-        return self.root / "images"
+        """``SURVEY/images``."""
+        return self.layout.images
+
+    @property
+    def ranges_dir(self) -> Path:
+        """``SURVEY/ranges``, whether or not it exists (``ranges`` writes it)."""
+        return self.layout.ranges
+
+    @property
+    def sfm_dir(self) -> Path:
+        """``SURVEY/sfm``, whether or not it holds a model (``sfm`` writes it); see ``sfm``."""
+        return self.layout.sfm
+
+    @property
+    def mesh_path(self) -> Path:
+        """``SURVEY/mesh.ply``, where ``sfm`` writes the mesh (the discovered one, which may
+        be ``mesh.obj``, is ``mesh``)."""
+        return self.layout.mesh
 
     @property
     def without_range(self) -> list[SurveyItem]:
@@ -77,7 +100,7 @@ class Survey:
     @property
     def work_dir(self) -> Path:
         """``SURVEY/seacolour``: where stages put their default outputs."""
-        return self.root / "seacolour"
+        return self.layout.work
 
 
 def files_by_stem(folder: Path, suffixes: tuple[str, ...]
@@ -133,23 +156,23 @@ def discover_survey(root: str | os.PathLike) -> Survey:
         raise SurveyError(f"{root}: is a file, not a survey folder")
     if not root.is_dir():
         raise SurveyError(f"{root}: survey folder does not exist")
-    images_dir = root / "images"
+    layout = SurveyLayout(root)
+    images_dir = layout.images
     if not images_dir.is_dir():
         raise SurveyError(f"{root}: no images/ folder (see the survey folder contract)")
     images, ignored = files_by_stem(images_dir, IMAGE_SUFFIXES)
     if not images:
         raise SurveyError(f"{images_dir}: no images ({', '.join(IMAGE_SUFFIXES)})")
     ranges: dict[str, Path] = {}
-    ranges_dir = root / "ranges"
+    ranges_dir = layout.ranges
     if ranges_dir.is_dir():
         ranges, _ = files_by_stem(ranges_dir, RANGE_SUFFIXES)
     items = [SurveyItem(stem, path, ranges.get(stem)) for stem, path in sorted(images.items())]
     orphans = [path for stem, path in sorted(ranges.items()) if stem not in images]
-    sfm_dir = root / "sfm"
+    sfm_dir = layout.sfm
     has_model = sfm_dir.is_dir() and any(
         (sfm_dir / f"images.{ext}").is_file() for ext in ("txt", "bin"))
-    mesh = next((root / name for name in ("mesh.ply", "mesh.obj") if (root / name).is_file()),
-                None)
+    mesh = next((path for path in layout.meshes if path.is_file()), None)
     return Survey(root, items, sfm_dir if has_model else None, mesh, orphans, ignored)
 
 

@@ -46,9 +46,7 @@ from pathlib import Path
 from typing import IO, Any, NamedTuple
 
 from seacolour.errors import SeacolourError
-
-# Imported as a module, not by name, so that io.py may import this module at its top level.
-from seacolour.survey import io as survey_io
+from seacolour.survey.errors import SurveyError, UnreadableFileError
 
 logger = logging.getLogger(__name__)
 
@@ -203,7 +201,7 @@ def read_metadata(path: str | os.PathLike) -> ImageMetadata:
             if head[:4] in (b"II*\0", b"MM\0*", b"II+\0", b"MM\0+"):
                 return _read_tiff(path, f)
     except OSError as exc:
-        raise survey_io.UnreadableFileError(
+        raise UnreadableFileError(
             f"{path}: cannot read file ({exc.strerror or exc})") from None
     logger.debug("%s: not a JPEG, PNG or TIFF file; no metadata read", path)
     return ImageMetadata(source=str(path))
@@ -784,7 +782,7 @@ def copy_metadata_jpeg(source: str | os.PathLike | ImageMetadata, jpeg_bytes: by
             else:
                 kept.append(_segment(marker, payload))
     except _Malformed as exc:
-        raise survey_io.SurveyError(f"new JPEG bytes: not a valid JPEG ({exc})") from None
+        raise SurveyError(f"new JPEG bytes: not a valid JPEG ({exc})") from None
     inserted = _jpeg_metadata_segments(meta, icc)
     replaced = {kind for kind, _ in inserted}
     kept = [s for s in kept if _jpeg_kind(s[1], s[4:]) not in replaced]
@@ -799,14 +797,14 @@ def _jpeg_metadata_segments(meta: ImageMetadata, icc: bool) -> list[tuple[str, b
     for kind, payloads in (("exif", exif), ("xmp", xmp)):
         for payload in payloads:
             if len(payload) > _MAX_SEGMENT:
-                raise survey_io.SurveyError(f"{meta.source or 'source'}: {kind.upper()} of "
+                raise SurveyError(f"{meta.source or 'source'}: {kind.upper()} of "
                                             f"{len(payload)} bytes does not fit a JPEG "
                                             f"segment (at most {_MAX_SEGMENT})")
             out.append((kind, _segment(0xE1, payload)))
     if icc and meta.icc:
         n = -(-len(meta.icc) // _ICC_CHUNK)
         if n > 255:
-            raise survey_io.SurveyError(f"{meta.source or 'source'}: ICC profile of "
+            raise SurveyError(f"{meta.source or 'source'}: ICC profile of "
                                         f"{len(meta.icc)} bytes is too large for JPEG "
                                         "(255 chunks at most)")
         for i in range(n):
@@ -850,20 +848,20 @@ def png_with_metadata(png_bytes: bytes, meta: ImageMetadata, *, linear: bool) ->
     """
     data = bytes(png_bytes)
     if data[:8] != _PNG_SIGNATURE:
-        raise survey_io.SurveyError("new PNG bytes: not a PNG (bad signature)")
+        raise SurveyError("new PNG bytes: not a PNG (bad signature)")
     chunks: list[tuple[bytes, bytes]] = []
     pos = 8
     while pos < len(data):
         if pos + 12 > len(data):
-            raise survey_io.SurveyError(f"new PNG bytes: truncated chunk at byte {pos}")
+            raise SurveyError(f"new PNG bytes: truncated chunk at byte {pos}")
         length, kind = int.from_bytes(data[pos:pos + 4], "big"), data[pos + 4:pos + 8]
         end = pos + 12 + length
         if end > len(data):
-            raise survey_io.SurveyError(f"new PNG bytes: truncated {kind!r} chunk at byte {pos}")
+            raise SurveyError(f"new PNG bytes: truncated {kind!r} chunk at byte {pos}")
         chunks.append((kind, data[pos:end]))
         pos = end
     if not chunks or chunks[0][0] != b"IHDR":
-        raise survey_io.SurveyError("new PNG bytes: no IHDR chunk first")
+        raise SurveyError("new PNG bytes: no IHDR chunk first")
     new: list[bytes] = []
     drop = {b"eXIf"} if meta.exif else set()
     if linear:

@@ -52,6 +52,15 @@ from pathlib import Path
 import numpy as np
 
 from seacolour.errors import SeacolourError
+from seacolour.survey.encoding import (
+    ImageMetadata,
+    copy_metadata_jpeg,
+    detect_encoding,
+    png_with_metadata,
+    read_metadata,
+)
+from seacolour.survey.errors import SurveyError, UnreadableFileError, WriteError
+from seacolour.survey.headers import HeaderError, jpeg_layout, npy_layout, png_layout
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
 RANGE_SUFFIXES = (".tif", ".tiff", ".npy", ".exr")
@@ -60,29 +69,6 @@ BAYER_PATTERNS = ("RGGB", "BGGR", "GRBG", "GBRG")
 ENCODINGS = ("linear", "srgb")
 
 log = logging.getLogger(__name__)
-
-
-class SurveyError(SeacolourError):
-    """A survey file or folder that breaks the contract; the message names the path."""
-
-
-class WriteError(OSError):
-    """A write that failed (disk full, no permission, ...); the message names the path.
-
-    Built as ``WriteError(errno, "PATH: what failed (reason)")``: ``errno`` is kept for
-    callers, and ``str()`` is the message alone, without the ``[Errno N]`` prefix.
-    """
-
-    def __str__(self) -> str:
-        return str(self.strerror) if self.strerror else super().__str__()
-
-
-class UnreadableFileError(SurveyError):
-    """A file that cannot be decoded at all: corrupt, truncated, empty or unreadable.
-
-    Survey-wide passes may skip such an image (with a warning) where a file that decodes
-    but breaks the contract (wrong size, dtype, channels) is always an error.
-    """
 
 
 #: Default limit on the pixels (width x height) an image or range-map file may declare,
@@ -137,8 +123,12 @@ def _check_limit(max_pixels: object) -> float:
     return float(max_pixels)
 
 
-def _count(value: float) -> str:
-    """``1.6e9``, ``1e8``: a pixel count as the message and the flag write it."""
+def pixel_count(value: float) -> str:
+    """``1.6e9``, ``1e8``: a pixel count as the message and the flag write it.
+
+    >>> pixel_count(1.6e9), pixel_count(1e8), pixel_count(640)
+    ('1.6e9', '1e8', '640')
+    """
     mantissa, _, exponent = f"{value:.3g}".partition("e")
     return f"{mantissa}e{int(exponent)}" if exponent else mantissa
 
@@ -149,8 +139,8 @@ def _check_pixels(path: Path, width: int, height: int, max_pixels: float,
     pixels = width * height * depth
     if pixels > max_pixels:
         size = f"{width}x{height}" + (f"x{depth}" if depth > 1 else "")
-        raise SurveyError(f"{path}: declares {size} pixels ({_count(pixels)}), more than "
-                          f"--max-pixels {_count(max_pixels)}")
+        raise SurveyError(f"{path}: declares {size} pixels ({pixel_count(pixels)}), more than "
+                          f"--max-pixels {pixel_count(max_pixels)}")
 
 
 def _cv2():
@@ -166,8 +156,6 @@ def _decode(path: Path, max_pixels: float = MAX_PIXELS) -> np.ndarray:
     place); only the bytes up to the end marker are mapped and decoded, so neither a huge
     declared size nor a huge file costs memory. PNG grey+alpha comes back as 2 channels.
     """
-    from seacolour.survey.headers import HeaderError, jpeg_layout, png_layout
-
     suffix = path.suffix.lower()
     if suffix not in IMAGE_SUFFIXES:
         raise SurveyError(f"{path}: unsupported image format {suffix!r} "
@@ -342,8 +330,6 @@ def read_image(path: str | os.PathLike, options: ImageOptions | None = None) -> 
 
 def _metadata(path: Path):
     """The file's metadata (:func:`seacolour.survey.encoding.read_metadata`) or None."""
-    from seacolour.survey.encoding import read_metadata
-
     try:
         return read_metadata(path)
     except (OSError, ValueError):
@@ -351,8 +337,6 @@ def _metadata(path: Path):
 
 
 def _encoding(meta, dtype: np.dtype) -> str:
-    from seacolour.survey.encoding import detect_encoding
-
     return detect_encoding(meta, 8 if np.dtype(dtype) == np.uint8 else 16)[0]
 
 
@@ -419,8 +403,6 @@ def _normalise(path: Path, arr: np.ndarray, bit_depth: int | None) -> np.ndarray
 
 def image_size(path: str | os.PathLike) -> tuple[int, int] | None:
     """``(width, height)`` of an image from its header; None if it cannot be told cheaply."""
-    from seacolour.survey.headers import jpeg_layout, png_layout
-
     path = Path(path)
     suffix = path.suffix.lower()
     try:
@@ -442,8 +424,6 @@ def image_size(path: str | os.PathLike) -> tuple[int, int] | None:
 
 def range_size(path: str | os.PathLike) -> tuple[int, int] | None:
     """``(width, height)`` of a range map from its header; None if it cannot be told cheaply."""
-    from seacolour.survey.headers import npy_layout
-
     path = Path(path)
     suffix = path.suffix.lower()
     try:
@@ -530,8 +510,6 @@ def read_range(path: str | os.PathLike, max_pixels: float = MAX_PIXELS) -> np.nd
 
 def _read_npy(path: Path, max_pixels: float) -> np.ndarray:
     """A ``.npy`` range map, its header checked before the data are allocated and read."""
-    from seacolour.survey.headers import HeaderError, npy_layout
-
     try:
         with open(path, "rb") as f:
             shape, dtype = npy_layout(f)
@@ -690,8 +668,6 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray, fmt: str = "png16", *,
         clean = linear_to_srgb(clean)
     meta = None
     if metadata is not None:
-        from seacolour.survey.encoding import ImageMetadata, read_metadata
-
         meta = metadata if isinstance(metadata, ImageMetadata) else read_metadata(metadata)
     if fmt == "tif16":
         import tifffile
@@ -715,8 +691,6 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray, fmt: str = "png16", *,
         raise SeacolourError(f"{path}: could not encode image as {fmt}")
     data = buf.tobytes()
     if meta is not None:
-        from seacolour.survey.encoding import copy_metadata_jpeg, png_with_metadata
-
         if fmt == "jpg8":
             # The source's ICC profile describes sRGB values: only keep it for sRGB output.
             data = copy_metadata_jpeg(meta, data, icc=encoding == "srgb")
