@@ -5,10 +5,10 @@ seafloor heightfield of about one million triangles and a downward-looking 1360x
 (fx = fy = 1500 px, the simulator's reference) 2.5 m above it, then times, per image:
 
 * ``raster``: :class:`seacolour.ranges.MeshRanges` with the default engine, the exact numba
-  z-buffer :class:`~seacolour.ranges.Rasteriser` (frustum-culled chunks of faces, ray/plane
+  z-buffer :class:`~seacolour.geometry.Rasteriser` (frustum-culled chunks of faces, ray/plane
   intersection per pixel in float64), one thread and with a thread pool of ``--threads``
   (the kernel releases the GIL);
-* ``embreex``: :func:`seacolour.ranges.range_map` (Embree 2 through embreex: rotation of the
+* ``embreex``: :func:`seacolour.geometry.range_map` (Embree 2 through embreex: rotation of the
   cached pixel rays into the world, tracing, conversion), likewise (embreex's tracing loop
   holds the GIL, so threads do not help it);
 * ``trimesh intersects_id`` / ``intersects_location``: trimesh's Embree-backed ray queries;
@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from seacolour.ranges import MeshRanges, RayCaster, interpolate_point_ranges, range_map
+from seacolour.geometry import MeshRanges, RayCaster, interpolate_point_ranges, range_map
 from seacolour.sfm.model import Camera, View
 
 WIDTH, HEIGHT, FOCAL = 1360, 1024, 1500.0

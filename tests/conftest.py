@@ -1,13 +1,66 @@
-"""Shared fixtures: small simulated surveys, simulated once per test session."""
+"""Shared fixtures: small simulated surveys, simulated once per test session.
+
+Plain helpers for the tests of the one-line error contract (``snapshot``, ``one_line``,
+``refused``, ``invoke``) are in ``tests/helpers.py``.
+"""
 
 from __future__ import annotations
 
-import pytest
+import functools
+import shutil
+from pathlib import Path
 
+import pytest
+import typer.main
+import typer.testing
+
+from helpers import SMALL_N_IMAGES, SMALL_SIZE
+from seacolour import fit_survey  # the public name: stable when the pipeline moves
 from seacolour.simulate import SimulationResult, simulate_survey
 
 SIM_N_IMAGES = 24
 SIM_SIZE = (160, 120)
+
+# typer's CliRunner builds the click command of the app anew on every ``invoke``, evaluating
+# the annotations of every option of every command (about 40 ms of CPU for seacolour's CLI,
+# more than most refused runs take themselves; hundreds of in-process runs in the fast
+# tier). Built once per app instead: click commands hold no state between runs, and no
+# test changes the app. (If typer renames the private name, runs are only slower again.)
+if hasattr(typer.testing, "_get_command"):
+    typer.testing._get_command = functools.cache(typer.main.get_command)
+
+
+@pytest.fixture(scope="session")
+def small_sim(tmp_path_factory) -> SimulationResult:
+    """A 6-image, 64x48 survey (images, ranges, sfm/, mesh.ply), seed 0, and its truth.
+
+    Read-only and shared by every test of a worker: tests that change it take the
+    :func:`survey` copy.
+    """
+    out = tmp_path_factory.mktemp("small") / "survey"
+    return simulate_survey(out, n_images=SMALL_N_IMAGES, size=SMALL_SIZE, seed=0)
+
+
+@pytest.fixture(scope="session")
+def small_pixel_model(small_sim, tmp_path_factory) -> Path:
+    """A pixel-mode model of :func:`small_sim` (read-only, shared: copy it with :func:`model`)."""
+    return fit_survey(small_sim.survey, mode="pixel",
+                      out=tmp_path_factory.mktemp("small_model") / "model.npz")
+
+
+@pytest.fixture
+def survey(small_sim, tmp_path) -> Path:
+    """A private copy of :func:`small_sim`'s survey, ``tmp_path / "survey"`` (tests may
+    damage it). Modules with a survey of their own define a ``survey`` fixture of theirs."""
+    root = tmp_path / "survey"
+    shutil.copytree(small_sim.survey, root)
+    return root
+
+
+@pytest.fixture
+def model(small_pixel_model, tmp_path) -> Path:
+    """A private copy of :func:`small_pixel_model`, ``tmp_path / "model.npz"``."""
+    return Path(shutil.copy(small_pixel_model, tmp_path / "model.npz"))
 
 
 @pytest.fixture(scope="session")

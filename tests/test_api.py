@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 import seacolour
+from helpers import SMALL_SIZE
 from seacolour import plots
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,6 +111,7 @@ def test_python_blocks_are_found():
     assert blocks == ["a = 1\n", "b = 2\n"]
 
 
+@pytest.mark.slow  # simulates, fits, corrects, scores and draws: about 4 s of CPU
 def test_the_api_example_runs(tmp_path, monkeypatch):
     """Every ``python`` block of docs/api.md, in order, in one namespace, in a fresh folder
     (the example simulates its own 12-image survey there)."""
@@ -136,16 +138,14 @@ def test_the_api_example_runs(tmp_path, monkeypatch):
 
 # --------------------------------------------------------------------------- draw_* Figures
 
-W, H = 64, 48
+W, H = SMALL_SIZE  # the size of conftest's small survey
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    """An 8-image 64x48 survey, its images in memory, and attenuation and pixel models fitted
-    in memory (no pipeline: fast)."""
-    root = tmp_path_factory.mktemp("api") / "survey"
-    sim = seacolour.simulate_survey(root, n_images=8, size=(W, H), seed=1)
-    survey = seacolour.discover_survey(sim.survey)
+def tiny(small_sim):
+    """conftest's 6-image 64x48 survey (shared, read-only), its images in memory, and
+    attenuation and pixel models fitted in memory (no pipeline: fast)."""
+    survey = seacolour.discover_survey(small_sim.survey)
     images = [seacolour.load_item(item) for item in survey.items]
     edges = seacolour.range_bin_edges([r for _, r in images], bins=8)
     stats = seacolour.SurveyStats.empty(H, W, edges, grid=8)
@@ -170,6 +170,7 @@ def _same_file(path: Path, fig) -> None:
     assert data == _png(fig)
 
 
+@pytest.mark.slow  # four 12-panel Figures rendered to PNG: about 9 s of CPU
 def test_draw_pixel_fits(tiny, tmp_path):
     survey, _, params, _ = tiny
     samples = seacolour.sample_pixels(survey, [(32, 24), (5, 40)], workers=1)
@@ -199,6 +200,7 @@ def test_draw_parameter_maps(tiny, tmp_path):
     _same_file(plots.plot_parameter_maps(pixel, tmp_path / "pm.png"), without)
 
 
+@pytest.mark.slow  # eight Figures rendered to PNG: about 3.5 s of CPU
 def test_draw_before_after_and_histograms_from_folders_and_arrays(tiny, tmp_path):
     survey, images, params, _ = tiny
     stems = [survey.items[0].stem, survey.items[5].stem]

@@ -10,7 +10,6 @@ a warning by default, an error with --strict) and the --scheduler option.
 
 from __future__ import annotations
 
-import hashlib
 import inspect
 import json
 import shutil
@@ -22,54 +21,20 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from helpers import SMALL_N_IMAGES, one_line, snapshot
+from helpers import SMALL_SIZE as SIZE  # width, height of the simulated survey
 from seacolour.cli import app
 from seacolour.survey import write_range
 
 runner = CliRunner()
 
-SIZE = (64, 48)  # width, height of the simulated survey
-STEMS = [f"img_{k:04d}" for k in range(6)]
+STEMS = [f"img_{k:04d}" for k in range(SMALL_N_IMAGES)]
+
+# The survey and the pixel-mode model the cases damage are conftest's ``survey`` and
+# ``model`` fixtures: private copies of one small simulated survey.
 
 
-@pytest.fixture(scope="module")
-def simulated(tmp_path_factory) -> tuple[Path, Path]:
-    """One small simulated survey (images, ranges, sfm/, mesh.ply) and a pixel-mode model."""
-    from seacolour.pipeline import fit_survey
-    from seacolour.simulate import simulate_survey
-
-    base = tmp_path_factory.mktemp("bad_input")
-    result = simulate_survey(base / "survey", n_images=len(STEMS), size=SIZE, seed=0)
-    model = fit_survey(result.survey, mode="pixel", out=base / "model.npz")
-    return result.survey, model
-
-
-@pytest.fixture
-def survey(simulated, tmp_path) -> Path:
-    root = tmp_path / "survey"
-    shutil.copytree(simulated[0], root)
-    return root
-
-
-@pytest.fixture
-def model(simulated, tmp_path) -> Path:
-    return Path(shutil.copy(simulated[1], tmp_path / "model.npz"))
-
-
-def snapshot(folder: Path) -> dict[str, tuple]:
-    """Every path under ``folder``: files by size, mtime and content, folders by name."""
-    out: dict[str, tuple] = {}
-    for path in sorted(folder.rglob("*")):
-        rel = str(path.relative_to(folder))
-        if path.is_dir():
-            out[rel] = ("dir",)
-        else:
-            st = path.stat()
-            out[rel] = (st.st_size, st.st_mtime_ns,
-                        hashlib.sha256(path.read_bytes()).hexdigest())
-    return out
-
-
-def refused(args, *expected):
+def refusal(args, *expected):
     """A run that must fail with exit code 1 and one line holding every ``expected`` text."""
     return [str(a) for a in args], 1, expected
 
@@ -77,21 +42,6 @@ def refused(args, *expected):
 def usage(args, option):
     """A run that typer must refuse as a usage error (exit code 2) on ``option``."""
     return [str(a) for a in args], 2, (f"Invalid value for '{option}'",)
-
-
-def check_refused(result, code: int, expected: tuple[str, ...]) -> None:
-    output = result.output
-    assert "Traceback" not in output, output
-    assert result.exit_code == code, (result.exit_code, output, result.exception)
-    if code == 2:  # typer's own usage box: several lines by design
-        for text in expected:
-            assert text in output, output
-        return
-    lines = [line for line in output.splitlines() if line.strip()]
-    assert len(lines) == 1, output
-    assert lines[0].startswith("error: "), output
-    for text in expected:
-        assert text in lines[0], (text, lines[0])
 
 
 # --------------------------------------------------------------------------------------------
@@ -164,7 +114,7 @@ def _commands(root: Path, model: Path, *names: str) -> list[list]:
 
 
 def _all(root, model, names, *expected):
-    return [refused(args, *expected) for args in _commands(root, model, *names)]
+    return [refusal(args, *expected) for args in _commands(root, model, *names)]
 
 
 def _rename_in_model(root: Path, names: dict[str, str]) -> None:
@@ -265,7 +215,7 @@ def image_two_channels(root, model):
 
 
 def image_16bit_beyond_bit_depth(root, model):
-    return [refused([*args, "--bit-depth", "12"], "img_0000.png: value",
+    return [refusal([*args, "--bit-depth", "12"], "img_0000.png: value",
                     "does not fit --bit-depth 12 (max 4095)")
             for args in _commands(root, model, "check", "fit", "correct")]
 
@@ -274,13 +224,13 @@ def image_8bit_with_bit_depth(root, model):
     import cv2
 
     cv2.imwrite(str(root / "images" / "img_0000.png"), np.full((*SIZE[::-1], 3), 9, np.uint8))
-    return [refused([*args, "--bit-depth", "12"],
+    return [refusal([*args, "--bit-depth", "12"],
                     "img_0000.png: 8-bit image but --bit-depth 12 was given")
             for args in _commands(root, model, "check", "fit")]
 
 
 def image_rgb_with_bayer(root, model):
-    return [refused([*args, "--bayer", "RGGB"],
+    return [refusal([*args, "--bayer", "RGGB"],
                     "img_0000.png: --bayer given but the image already has colour channels")
             for args in _commands(root, model, "check", "fit")]
 
@@ -296,7 +246,7 @@ def image_1bit_tiff_as_bayer(root, model, make_tiny_survey):
     # The tiny survey has no sfm/: fit the paper's mode without exposure normalisation, so
     # --mode auto's "no sfm/ model" warning does not join the one error line.
     paper = {"check": [], "fit": ["--mode", "attenuation", "--exposure", "off"]}
-    return [refused([cmd, raw, "--bayer", "RGGB", *paper[cmd]],
+    return [refusal([cmd, raw, "--bayer", "RGGB", *paper[cmd]],
                     "s1.tif: Bayer mosaic must be 8- or 16-bit integers, got bool")
             for cmd in ("check", "fit")]
 
@@ -358,14 +308,14 @@ def range_unknown_everywhere(root, model):
 def range_unknown_everywhere_fit(root, model):
     _unknown_everywhere(root)
     # The paper's range-dependent mode needs known ranges (--mode auto would fall back).
-    return [refused([*args, "--mode", "attenuation"], "/ranges", "no known")
+    return [refusal([*args, "--mode", "attenuation"], "/ranges", "no known")
             for args in _commands(root, model, "fit")]
 
 
 def range_other_size_correct(root, model):
     # The last image's range map, one worker: the earlier images are corrected first.
     name = _set_range(root, "img_0005", np.full((47, 64), 2.0))
-    return [refused([*args, "--workers", "1"],
+    return [refusal([*args, "--workers", "1"],
                     f"{name}: range map is 64x47 but image img_0005.png is 64x48")
             for args in _commands(root, model, "correct")]
 
@@ -395,27 +345,27 @@ def images_folder_empty(root, model):
 def images_option_empty(root, model):
     empty = root.parent / "empty"
     empty.mkdir()
-    return [refused(["texture", root, "--images", empty, "--out", root.parent / "t.ply"],
+    return [refusal(["texture", root, "--images", empty, "--out", root.parent / "t.ply"],
                     "empty: no images (.png"),
-            refused(["evaluate", root, "--images", empty], "empty: no images (.png"),
-            refused(["consistency", root, "--images", empty, "--out", root.parent / "maps"],
+            refusal(["evaluate", root, "--images", empty], "empty: no images (.png"),
+            refusal(["consistency", root, "--images", empty, "--out", root.parent / "maps"],
                     "empty: no images (.png")]
 
 
 def images_option_missing(root, model):
     gone = root.parent / "gone"
-    return [refused(["texture", root, "--images", gone, "--out", root.parent / "t.ply"],
+    return [refusal(["texture", root, "--images", gone, "--out", root.parent / "t.ply"],
                     "gone: images folder does not exist"),
-            refused(["evaluate", root, "--images", gone], "gone: images folder does not exist")]
+            refusal(["evaluate", root, "--images", gone], "gone: images folder does not exist")]
 
 
 def images_option_matching_no_view(root, model):
     other = root.parent / "other"
     other.mkdir()
     shutil.copy(root / "images" / "img_0000.png", other / "unrelated.png")
-    return [refused(["texture", root, "--images", other, "--out", root.parent / "t.ply"],
+    return [refusal(["texture", root, "--images", other, "--out", root.parent / "t.ply"],
                     "other: no image matches a view of the SfM model"),
-            refused(["evaluate", root, "--images", other],
+            refusal(["evaluate", root, "--images", other],
                     "other: no image matches a view of the SfM model")]
 
 
@@ -424,50 +374,50 @@ def model_of_other_image_size(root, model, make_tiny_survey):
 
     other = fit_survey(make_tiny_survey(root.parent / "other"), mode="pixel",
                        out=root.parent / "other.npz")
-    return [refused(["correct", root, "--model", other, "--out", root.parent / "out"],
+    return [refusal(["correct", root, "--model", other, "--out", root.parent / "out"],
                     "other.npz: the model is for 8x6 images (width x height) but these "
                     "images are 64x48")]
 
 
 def model_future_version(root, model):
     future = _rewrite_header(model, root.parent / "future.npz", version=2)
-    return [refused(["correct", root, "--model", future, "--out", root.parent / "out"],
+    return [refusal(["correct", root, "--model", future, "--out", root.parent / "out"],
                     "future.npz: unsupported model file version 2"),
-            refused(["inspect", future], "future.npz: unsupported model file version 2")]
+            refusal(["inspect", future], "future.npz: unsupported model file version 2")]
 
 
 def model_other_format(root, model):
     other = _rewrite_header(model, root.parent / "other.npz", format="someone-else")
-    return [refused(["correct", root, "--model", other, "--out", root.parent / "out"],
+    return [refusal(["correct", root, "--model", other, "--out", root.parent / "out"],
                     "other.npz: not a seacolour model file (format 'someone-else'"),
-            refused(["inspect", other], "other.npz: not a seacolour model file")]
+            refusal(["inspect", other], "other.npz: not a seacolour model file")]
 
 
 def model_text_file(root, model):
     text = root.parent / "notes.npz"
     text.write_text("this is not a model\n")
-    return [refused(["correct", root, "--model", text, "--out", root.parent / "out"],
+    return [refusal(["correct", root, "--model", text, "--out", root.parent / "out"],
                     "notes.npz: corrupt or unreadable model file (not an .npz archive)"),
-            refused(["inspect", text], "notes.npz: corrupt or unreadable model file "
+            refusal(["inspect", text], "notes.npz: corrupt or unreadable model file "
                                        "(not an .npz archive)")]
 
 
 def model_is_an_image(root, model):
     image = root / "images" / "img_0000.png"
-    return [refused(["correct", root, "--model", image, "--out", root.parent / "out"],
+    return [refusal(["correct", root, "--model", image, "--out", root.parent / "out"],
                     "img_0000.png: corrupt or unreadable model file (not an .npz archive)")]
 
 
 def model_npz_without_header(root, model):
     plain = root.parent / "plain.npz"
     np.savez(plain, pixel_mean=np.zeros((48, 64, 3), np.float32))
-    return [refused(["correct", root, "--model", plain, "--out", root.parent / "out"],
+    return [refusal(["correct", root, "--model", plain, "--out", root.parent / "out"],
                     "plain.npz: corrupt or unreadable model file (no header entry)"),
-            refused(["inspect", plain], "plain.npz: corrupt or unreadable model file")]
+            refusal(["inspect", plain], "plain.npz: corrupt or unreadable model file")]
 
 
 def model_missing(root, model):
-    return [refused(["correct", root, "--model", root.parent / "nope.npz", "--out",
+    return [refusal(["correct", root, "--model", root.parent / "nope.npz", "--out",
                      root.parent / "out"], "nope.npz: no such model file")]
 
 
@@ -478,9 +428,9 @@ def model_is_a_folder(root, model):
     empty = root.parent / "empty"
     empty.mkdir()
     out = ["--out", root.parent / "out"]
-    return [refused(["correct", root, "--model", run, *out],
+    return [refusal(["correct", root, "--model", run, *out],
                     "run: is a folder, not a model file; did you mean", "run/model.npz?"),
-            refused(["correct", root, "--model", empty, *out],
+            refusal(["correct", root, "--model", empty, *out],
                     "empty: is a folder, not a model file")]
 
 
@@ -489,7 +439,7 @@ def model_not_a_model_in_run_folder(root, model):
     run.mkdir()
     (run / "metrics.json").write_text('{"raw": {}}\n')
     (run / "model.npz").write_text("not a model\n")
-    return [refused(["report", run], "run/model.npz: corrupt or unreadable model file")]
+    return [refusal(["report", run], "run/model.npz: corrupt or unreadable model file")]
 
 
 def sfm_matches_no_image(root, model):
@@ -497,15 +447,15 @@ def sfm_matches_no_image(root, model):
     expected = "sfm: none of its 6 image names ('ghost_img_0000.png'"
     no_view = "images: no image matches a view of the SfM model"
     shutil.rmtree(root / "ranges")
-    return ([refused(["ranges", root], expected, "matches a file in"),
-             refused(["ranges", root, "--method", "points"], expected)]
+    return ([refusal(["ranges", root], expected, "matches a file in"),
+             refusal(["ranges", root, "--method", "points"], expected)]
             + _all(root, model, ("evaluate", "texture", "consistency"), no_view))
 
 
 def mesh_without_faces_ranges(root, model):
     _vertices_only_ply(root / "mesh.ply", _read_vertices(root / "mesh.ply")[::50])
     shutil.rmtree(root / "ranges")
-    return [refused(["ranges", root], "mesh.ply: mesh has no faces")]
+    return [refusal(["ranges", root], "mesh.ply: mesh has no faces")]
 
 
 def mesh_without_faces(root, model):
@@ -525,9 +475,9 @@ def mesh_of_zero_area(root, model):
 
 def mesh_option_missing(root, model):
     nope = root.parent / "nope.ply"
-    return [refused(["texture", root, "--images", root / "images", "--out",
+    return [refusal(["texture", root, "--images", root / "images", "--out",
                      root.parent / "t.ply", "--mesh", nope], "nope.ply: no such mesh file"),
-            refused(["ranges", root, "--mesh", nope, "--overwrite"],
+            refusal(["ranges", root, "--mesh", nope, "--overwrite"],
                     "nope.ply: no such mesh file")]
 
 
@@ -543,15 +493,15 @@ def _without_sfm(root: Path) -> Path:
 def simulate_values(root, model):
     new = root.parent / "new"
     small = ["--n-images", "2", "--size", "16x12"]
-    return [refused(["simulate", new, "--n-images", "0"],
+    return [refusal(["simulate", new, "--n-images", "0"],
                     "n_images must be an integer from 2 to 100000, got 0"),
-            refused(["simulate", new, "--n-images", "-3"], "n_images must be", "got -3"),
-            refused(["simulate", new, "--size", "0x0"],
+            refusal(["simulate", new, "--n-images", "-3"], "n_images must be", "got -3"),
+            refusal(["simulate", new, "--size", "0x0"],
                     "size must be two integers from 8 to 8192 (width, height), got (0, 0)"),
-            refused(["simulate", new, "--size", "64x-48"], "got (64, -48)"),
-            refused(["simulate", new, "--size", "abc"],
+            refusal(["simulate", new, "--size", "64x-48"], "got (64, -48)"),
+            refusal(["simulate", new, "--size", "abc"],
                     "--size must look like WIDTHxHEIGHT (e.g. 340x256), got 'abc'"),
-            refused(["simulate", new, "--size", "64x48x3"], "--size must look like"),
+            refusal(["simulate", new, "--size", "64x48x3"], "--size must look like"),
             usage(["simulate", new, "--preset", "magic", *small], "--preset"),
             usage(["simulate", new, "--n-images", "many"], "--n-images")]
 
@@ -568,8 +518,8 @@ def fit_values(root, model):
             usage([*fit, "--target-mean", "2"], "--target-mean"),
             usage([*fit, "--target-mean", "-0.1"], "--target-mean"),
             usage([*fit, "--target-mean", "nan"], "--target-mean"),
-            refused([*fit, "--target-std", "-1"], "target_std must be finite and > 0, got -1.0"),
-            refused([*fit, "--target-std", "0"], "target_std must be finite and > 0, got 0.0"),
+            refusal([*fit, "--target-std", "-1"], "target_std must be finite and > 0, got -1.0"),
+            refusal([*fit, "--target-std", "0"], "target_std must be finite and > 0, got 0.0"),
             usage([*fit, "--target-std", "inf"], "--target-std"),
             usage([*fit, "--target-std", "0.9"], "--target-std"),
             usage([*fit, "--mode", "magic"], "--mode"),
@@ -581,7 +531,7 @@ def correct_values(root, model):
     out = ["--out", root.parent / "out"]
     return [usage([*correct, *out, "--workers", "0"], "--workers"),
             usage([*correct, *out, "--format", "bmp"], "--format"),
-            refused([*correct, "--out", root / "images"],
+            refusal([*correct, "--out", root / "images"],
                     "images: refusing to write corrected images into an input folder")]
 
 
@@ -592,7 +542,7 @@ def run_values(root, model):
             usage([*run, "--sample", "-1"], "--sample"),
             usage([*run, "--workers", "0"], "--workers"),
             usage([*run, "--target-mean", "2"], "--target-mean"),
-            refused([*run, "--target-std", "-1"], "target_std must be finite and > 0"),
+            refusal([*run, "--target-std", "-1"], "target_std must be finite and > 0"),
             usage([*run, "--mode", "magic"], "--mode")]
 
 
@@ -603,7 +553,7 @@ def run_format(root, model):
 def ranges_values(root, model):
     shutil.rmtree(root / "ranges")  # so a value let through would write range maps
     ranges = ["ranges", root]
-    return [*(refused([*ranges, "--scale", value], f"scale must be a positive number, got "
+    return [*(refusal([*ranges, "--scale", value], f"scale must be a positive number, got "
                                                    f"{float(value)!r}")
               for value in ("-1", "0", "nan", "inf")),
             usage([*ranges, "--workers", "0"], "--workers"),
@@ -619,20 +569,20 @@ def sfm_values(root, model):
             usage([*sfm, "--max-features", "0"], "--max-features"),
             usage([*sfm, "--workers", "0"], "--workers"),
             usage([*sfm, "--matcher", "magic"], "--matcher"),
-            refused([*sfm, "--camera-model", "MAGIC"],
+            refusal([*sfm, "--camera-model", "MAGIC"],
                     "unsupported camera model 'MAGIC' (not a COLMAP camera model)"),
-            refused([*sfm, "--intrinsics", "a,b"],
+            refusal([*sfm, "--intrinsics", "a,b"],
                     "--intrinsics must be numbers separated by commas or a COLMAP model "
                     "folder, got 'a,b'"),
-            refused([*pinhole, "1,2"], "intrinsics: camera model PINHOLE takes 4 parameters, "
+            refusal([*pinhole, "1,2"], "intrinsics: camera model PINHOLE takes 4 parameters, "
                                        "got 2"),
-            refused([*pinhole, "-50,50,32,24"],
+            refusal([*pinhole, "-50,50,32,24"],
                     "intrinsics: focal length of PINHOLE must be positive, got -50, 50"),
-            refused([*pinhole, "50,nan,32,24"],
+            refusal([*pinhole, "50,nan,32,24"],
                     "intrinsics: parameters of PINHOLE must be finite"),
-            refused([*sfm, "--scale-from", "baseline=-1"],
+            refusal([*sfm, "--scale-from", "baseline=-1"],
                     "scale_from baseline must be positive, got 'baseline=-1'"),
-            refused([*sfm, "--vocab-tree", root.parent / "vocab.bin"],
+            refusal([*sfm, "--vocab-tree", root.parent / "vocab.bin"],
                     "vocab.bin: no such vocabulary tree file"),
             usage([*sfm, "--mesh", "magic"], "--mesh")]
 
@@ -641,9 +591,9 @@ def texture_values(root, model):
     texture = ["texture", root, "--images", root / "images"]
     out = ["--out", root.parent / "t.ply"]
     return [usage([*texture, *out, "--max-views", "0"], "--max-views"),
-            refused([*texture, *out, "--max-views", "1000"],
+            refusal([*texture, *out, "--max-views", "1000"],
                     "max_views must be an integer from 1 to 255, got 1000"),
-            refused([*texture, "--out", root.parent / "t.xyz"],
+            refusal([*texture, "--out", root.parent / "t.xyz"],
                     "t.xyz: unsupported model format '.xyz' (supported: .ply, .obj, .glb)")]
 
 
@@ -651,7 +601,7 @@ def consistency_values(root, model):
     out = ["--out", root.parent / "maps"]
     return [usage(["consistency", root, "--images", root / "images", *out, "--min-views",
                    "1"], "--min-views"),
-            refused(["consistency", root, "--images", f"bad name={root / 'images'}", *out],
+            refusal(["consistency", root, "--images", f"bad name={root / 'images'}", *out],
                     "image set name 'bad name' must be letters, digits")]
 
 
@@ -703,7 +653,7 @@ def test_bad_input_is_one_line_and_touches_nothing(case, survey, model, make_tin
     before = snapshot(survey.parent)
     for argv, code, expected in runs:
         result = runner.invoke(app, ["-q", *argv])
-        check_refused(result, code, expected)
+        one_line(result, *expected, code=code)
         assert snapshot(survey.parent) == before, argv
 
 

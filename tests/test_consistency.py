@@ -18,7 +18,7 @@ from seacolour.consistency import (
     vertex_variance,
 )
 from seacolour.evaluate import PointStats, evaluate_survey, visible_points
-from seacolour.ranges import RayCaster, cast_view
+from seacolour.geometry import RayCaster, cast_view
 from seacolour.sfm import Camera, View, read_mesh
 from seacolour.survey import SurveyError
 

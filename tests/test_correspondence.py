@@ -252,6 +252,7 @@ def test_a_fall_off_the_views_cannot_measure_is_unclear_not_a_verdict():
         assert fit.free_gains  # exposure-only gains kept: strobes are not shown
 
 
+@pytest.mark.slow  # repeated surveys: about 5 s of CPU
 def test_the_fall_off_error_covers_the_truth():
     """Over repeated surveys with per-frame errors, the truth lies within two standard
     errors of the fall-off about as often as it should (>= 85% of 40; 95% nominal)."""

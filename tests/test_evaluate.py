@@ -23,7 +23,7 @@ from seacolour.evaluate import (
     sample_surface_points,
     visible_points,
 )
-from seacolour.ranges import RayCaster, cast_view
+from seacolour.geometry import RayCaster, cast_view
 from seacolour.sfm import Camera, View, write_colmap_text, write_ply
 from seacolour.survey import SurveyError, write_float_tiff, write_image, write_range
 

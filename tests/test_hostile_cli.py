@@ -9,7 +9,6 @@ shows the traceback of an unexpected error, and plots draw empty or constant dat
 
 from __future__ import annotations
 
-import hashlib
 import shutil
 import struct
 import subprocess
@@ -21,67 +20,15 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from helpers import SMALL_SIZE as SIZE  # width, height
+from helpers import invoke, one_line, refused, snapshot
 from seacolour.cli import app
 
 runner = CliRunner()
-SIZE = (64, 48)  # width, height
 
-
-@pytest.fixture(scope="module")
-def base(tmp_path_factory) -> Path:
-    """A 6-image 64x48 simulated survey (images, ranges, sfm/, mesh.ply)."""
-    from seacolour.simulate import simulate_survey
-
-    root = tmp_path_factory.mktemp("hostile_cli")
-    simulate_survey(root / "survey", n_images=6, size=SIZE, seed=0)
-    return root
-
-
-@pytest.fixture
-def survey(base, tmp_path) -> Path:
-    """A private copy of the survey (tests damage it)."""
-    shutil.copytree(base / "survey", tmp_path / "survey")
-    return tmp_path / "survey"
-
-
-def snapshot(folder: Path) -> dict[str, tuple]:
-    """Every path under ``folder``: files by size, mtime and content, folders by name."""
-    out: dict[str, tuple] = {}
-    for path in sorted(folder.rglob("*")):
-        rel = str(path.relative_to(folder))
-        if path.is_dir():
-            out[rel] = ("dir",)
-        else:
-            st = path.stat()
-            out[rel] = (st.st_size, st.st_mtime_ns, hashlib.sha256(path.read_bytes()).hexdigest())
-    return out
-
-
-def invoke(args, *, quiet: bool = True):
-    return runner.invoke(app, (["-q"] if quiet else []) + [str(a) for a in args])
-
-
-def one_line(result, code: int = 1) -> str:
-    """The one ``error:`` line of a refused run (asserting there is nothing else)."""
-    output = result.output
-    assert "Traceback" not in output, output
-    assert result.exit_code == code, (result.exit_code, output, result.exception)
-    lines = [line for line in output.splitlines() if line.strip()]
-    assert len(lines) == 1, output
-    assert lines[0].startswith("error: "), output
-    return lines[0]
-
-
-def refused(args, *expected: str, code: int = 1) -> str:
-    """Run ``args`` in the survey's parent folder's terms; check one line holding ``expected``
-    and that nothing under the parent folder changed (inputs untouched, nothing written)."""
-    parent = Path(str(args[1])).parent
-    before = snapshot(parent)
-    line = one_line(invoke(args), code)
-    for text in expected:
-        assert text in line, (text, line)
-    assert snapshot(parent) == before, args
-    return line
+# ``survey`` (conftest) is a private copy of a 6-image 64x48 simulated survey (images,
+# ranges, sfm/, mesh.ply): tests damage it. ``refused(survey.parent, args, ...)``: nothing
+# beside it changes either (inputs untouched, nothing written).
 
 
 def _write_ascii_ply(path: Path, vertices, faces) -> None:
@@ -139,7 +86,7 @@ def test_malformed_mesh_same_line_from_every_command(kind, survey):
     vertices, faces = read_mesh(survey / "mesh.ply")
     vertices, faces = vertices[:3000], faces[(faces < 3000).all(axis=1)]
     _write_ascii_ply(survey / "mesh.ply", *_broken(kind, vertices, faces))
-    lines = {refused(args, f"{survey / 'mesh.ply'}: ", *MESH_PROBLEMS[kind])
+    lines = {refused(survey.parent, args, f"{survey / 'mesh.ply'}: ", *MESH_PROBLEMS[kind])
              for args in _mesh_commands(survey)}
     assert len(lines) == 1, lines  # the same line, word for word
 
@@ -187,10 +134,10 @@ def _flatten_images(root: Path, value: int) -> None:
 def test_constant_images_refused_by_consistency_and_evaluate(value, survey):
     _flatten_images(survey, value)
     expected = (f"{survey / 'images'}: all 6 images are constant (no spatial variance)",)
-    refused(["evaluate", survey, "--images", survey / "images", "--json",
-             survey.parent / "m.json"], *expected)
-    refused(["consistency", survey, "--images", survey / "images", "--out",
-             survey.parent / "maps"], *expected)
+    refused(survey.parent, ["evaluate", survey, "--images", survey / "images", "--json",
+                            survey.parent / "m.json"], *expected)
+    refused(survey.parent, ["consistency", survey, "--images", survey / "images", "--out",
+                            survey.parent / "maps"], *expected)
 
 
 def test_constant_images_refused_by_run(survey):
@@ -261,7 +208,7 @@ def test_range_bin_edges_are_scale_free():
 ])
 def test_ranges_scale_outside_sane_bounds_refused(scale, text, survey):
     shutil.rmtree(survey / "ranges")  # so that a scale let through would write range maps
-    line = refused(["ranges", survey, "--scale", scale], text)
+    line = refused(survey.parent, ["ranges", survey, "--scale", scale], text)
     assert "pass the metres per model unit" in line
 
 
@@ -275,7 +222,7 @@ def test_constant_corrected_set_refused_by_evaluate(survey):
     flat = survey.parent / "flat"
     for path in sorted((survey / "images").glob("*.png")):
         write_image(flat / path.name, np.full((*SIZE[::-1], 3), 0.5))
-    refused(["evaluate", survey, "--images", flat],
+    refused(survey.parent, ["evaluate", survey, "--images", flat],
             f"{flat}: all 6 images are constant (no spatial variance); a constant image set "
             "cannot be scored")
 
@@ -327,13 +274,13 @@ def test_corrupt_colmap_text_model_names_file_and_line(case, survey):
     _edit_line(survey / "sfm" / name, number, edit)
     for args in (["ranges", survey, "--overwrite"],
                  ["evaluate", survey, "--images", survey / "images"]):
-        line = refused(args, f"{survey / 'sfm' / name}: {text}")
+        line = refused(survey.parent, args, f"{survey / 'sfm' / name}: {text}")
         assert "Check failed" not in line and ".cc:" not in line
 
 
 def test_colmap_text_model_not_utf8(survey):
     (survey / "sfm" / "images.txt").write_bytes(b"\xff\xfe\x00garbage\x00" * 10)
-    refused(["ranges", survey, "--overwrite"],
+    refused(survey.parent, ["ranges", survey, "--overwrite"],
             f"{survey / 'sfm' / 'images.txt'}: not a text file (byte 0 is not UTF-8)")
 
 
@@ -346,7 +293,7 @@ def test_truncated_colmap_binary_model_names_the_files(survey):
         (sfm / f"{name}.txt").unlink()
     data = (sfm / "images.bin").read_bytes()
     (sfm / "images.bin").write_bytes(data[:len(data) // 2])
-    line = refused(["ranges", survey, "--overwrite"],
+    line = refused(survey.parent, ["ranges", survey, "--overwrite"],
                    f"{sfm}: cannot read COLMAP model (corrupt or truncated model files: ",
                    "images.bin")
     assert "::" not in line
@@ -546,14 +493,17 @@ def test_consistency_duplicate_set_name_refused(survey, tmp_path):
     other = tmp_path / "other"
     shutil.copytree(survey / "images", other)
     out = ["--out", survey.parent / "maps"]
-    refused(["consistency", survey, "--images", f"a={survey / 'images'}", "--images",
-             f"a={other}", *out], "--images: image set name 'a' given twice")
+    refused(survey.parent, ["consistency", survey, "--images", f"a={survey / 'images'}",
+                            "--images", f"a={other}", *out],
+            "--images: image set name 'a' given twice")
     # Named after their folders, two sets called "images" collide the same way.
     (tmp_path / "run" / "images").parent.mkdir()
     shutil.copytree(survey / "images", tmp_path / "run" / "images")
-    refused(["consistency", survey, "--images", survey / "images", "--images",
-             tmp_path / "run" / "images", *out], "image set name 'images' given twice")
-    refused(["consistency", survey, "--images", "a=", *out], "--images 'a=': no folder")
+    refused(survey.parent, ["consistency", survey, "--images", survey / "images", "--images",
+                            tmp_path / "run" / "images", *out],
+            "image set name 'images' given twice")
+    refused(survey.parent, ["consistency", survey, "--images", "a=", *out],
+            "--images 'a=': no folder")
 
 
 def test_multiview_camera_size_mismatch_names_the_image(survey):
@@ -564,7 +514,8 @@ def test_multiview_camera_size_mismatch_names_the_image(survey):
     expected = (f"{survey / 'images' / 'img_0000.png'}: image is 64x48 but its camera in "
                 f"{survey / 'sfm'} is 32x24")
     for mode in ("multiview", "auto"):
-        refused(["fit", survey, "--mode", mode, "--out", survey.parent / "m.npz"], expected)
+        refused(survey.parent, ["fit", survey, "--mode", mode, "--out", survey.parent / "m.npz"],
+                expected)
 
 
 # --------------------------------------------------------------------------------------------
@@ -604,7 +555,8 @@ def test_a_negative_camera_width_names_the_line(survey):
     (text / "cameras.txt").write_text("\n".join(lines) + "\n")
     shutil.rmtree(survey / "sfm")
     shutil.copytree(text, survey / "sfm")
-    refused(["ranges", survey, "--overwrite"], f"{survey / 'sfm' / 'cameras.txt'}: line {k + 1}",
+    refused(survey.parent, ["ranges", survey, "--overwrite"],
+            f"{survey / 'sfm' / 'cameras.txt'}: line {k + 1}",
             "WIDTH and HEIGHT must be positive integers")
 
 
@@ -620,5 +572,5 @@ def test_an_output_that_is_no_regular_file_is_not_replaced(survey, tmp_path):
 
 
 def test_an_image_set_needs_a_name_before_the_equals_sign(survey):
-    refused(["consistency", survey, "--images", f"={survey / 'images'}", "--out",
-             survey.parent / "maps"], "no set name before '='")
+    refused(survey.parent, ["consistency", survey, "--images", f"={survey / 'images'}", "--out",
+                            survey.parent / "maps"], "no set name before '='")

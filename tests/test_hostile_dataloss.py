@@ -9,7 +9,6 @@ that fills up.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -20,22 +19,19 @@ import threading
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
 
-from seacolour.cli import app
+from helpers import invoke, one_line, refused, snapshot
 from seacolour.guard import LOCK_NAME
-
-runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
-def base(tmp_path_factory) -> Path:
-    """A 6-image 64x48 simulated survey, two models (pixel, greyworld) and a run folder."""
+def base(small_sim, tmp_path_factory) -> Path:
+    """A copy of conftest's 6-image 64x48 simulated survey, two models (pixel, greyworld)
+    and a run folder."""
     from seacolour.pipeline import fit_survey, run_survey
-    from seacolour.simulate import simulate_survey
 
     root = tmp_path_factory.mktemp("dataloss")
-    survey = simulate_survey(root / "survey", n_images=6, size=(64, 48), seed=0).survey
+    survey = Path(shutil.copytree(small_sim.survey, root / "survey"))
     fit_survey(survey, mode="pixel", out=root / "pixel.npz")
     fit_survey(survey, mode="greyworld", out=root / "greyworld.npz")
     run = root / "run"
@@ -52,43 +48,9 @@ def work(base, tmp_path) -> Path:
     return tmp_path / "w"
 
 
-def snapshot(folder: Path) -> dict[str, tuple]:
-    """Every path under ``folder``: files by size, mtime and content, folders, links."""
-    out: dict[str, tuple] = {}
-    for path in sorted(folder.rglob("*")):
-        rel = str(path.relative_to(folder))
-        if path.is_symlink():
-            out[rel] = ("link", os.readlink(path))
-        elif path.is_dir():
-            out[rel] = ("dir",)
-        else:
-            st = path.stat()
-            out[rel] = (st.st_size, st.st_mtime_ns, hashlib.sha256(path.read_bytes()).hexdigest())
-    return out
-
-
 def cli(*args):
-    return runner.invoke(app, ["-q", *map(str, args)])
-
-
-def one_line(result, *expected: str, code: int = 1) -> str:
-    """The run failed with ``code`` and one ``error:`` line holding every ``expected``."""
-    output = result.output
-    assert "Traceback" not in output, output
-    assert result.exit_code == code, (result.exit_code, output, result.exception)
-    lines = [line for line in output.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), output
-    for text in expected:
-        assert text in lines[0], (text, lines[0])
-    return lines[0]
-
-
-def refused(work: Path, args, *expected: str) -> str:
-    """``args`` is refused with one line and leaves everything under ``work`` as it was."""
-    before = snapshot(work)
-    line = one_line(cli(*args), *expected)
-    assert snapshot(work) == before, args
-    return line
+    """:func:`helpers.invoke` on ``args`` (``-q``): ``cli("fit", survey, ...)``."""
+    return invoke(args)
 
 
 def pngs(folder: Path) -> dict[str, bytes]:

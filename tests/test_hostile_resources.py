@@ -12,7 +12,6 @@ warning per folder.
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import shutil
@@ -25,97 +24,30 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
-from seacolour.cli import app
+from helpers import SMALL_SIZE as SIZE  # width, height of the simulated survey
+from helpers import invoke, one_line, snapshot
 
-runner = CliRunner()
-
-SIZE = (64, 48)  # width, height of the simulated survey
-N_IMAGES = 6
 VICTIM = "img_0002"  # the image (and range map) the cases replace
 
+# ``survey`` and ``model`` (conftest) are private copies of one small simulated survey and
+# a pixel-mode model of it.
 
-@pytest.fixture(scope="module")
-def simulated(tmp_path_factory) -> tuple[Path, Path]:
-    """One small simulated survey and a pixel-mode model of it (shared, read-only)."""
-    from seacolour.pipeline import fit_survey
-    from seacolour.simulate import simulate_survey
-
-    base = tmp_path_factory.mktemp("hostile_resources")
-    result = simulate_survey(base / "survey", n_images=N_IMAGES, size=SIZE, seed=0)
-    model = fit_survey(result.survey, mode="pixel", out=base / "model.npz")
-    return result.survey, model
-
-
-@pytest.fixture
-def survey(simulated, tmp_path) -> Path:
-    root = tmp_path / "survey"
-    shutil.copytree(simulated[0], root)
-    return root
-
-
-@pytest.fixture
-def model(simulated, tmp_path) -> Path:
-    return Path(shutil.copy(simulated[1], tmp_path / "model.npz"))
-
-
-# --------------------------------------------------------------------------------------------
-# Helpers
-# --------------------------------------------------------------------------------------------
-
-def snapshot(folder: Path) -> dict[str, tuple]:
-    """Every path under ``folder``: size, mtime and (below 64 MiB, or the first 64 MiB of a
-    bigger file, read in pieces) a content hash. Sparse multi-GB files cost no memory."""
-    out: dict[str, tuple] = {}
-    for path in sorted(folder.rglob("*")):
-        rel = str(path.relative_to(folder))
-        if path.is_dir():
-            out[rel] = ("dir",)
-            continue
-        digest = hashlib.sha256()
-        with open(path, "rb") as f:
-            for _ in range(64):
-                block = f.read(1 << 20)
-                if not block:
-                    break
-                digest.update(block)
-        st = path.stat()
-        out[rel] = (st.st_size, st.st_mtime_ns, digest.hexdigest())
-    return out
-
-
-def run(args, quiet: bool = True) -> object:
-    """The CLI in-process (``-q``: no progress bars, whose lines would be output too)."""
-    return runner.invoke(app, ["-q"] * quiet + [str(a) for a in args])
-
-
-def assert_refused(result, *expected: str, code: int = 1) -> str:
-    """Exit ``code``, no traceback, one ``error:`` line holding every ``expected`` text."""
-    output = result.output
-    assert "Traceback" not in output, output
-    assert result.exit_code == code, (result.exit_code, output, result.exception)
-    if code == 2:
-        for text in expected:
-            assert text in output, output
-        return output
-    lines = [line for line in output.splitlines() if line.strip()]
-    assert len(lines) == 1, output
-    assert lines[0].startswith("error: "), output
-    for text in expected:
-        assert text in lines[0], (text, lines[0])
-    return lines[0]
+#: Files are hashed up to 64 MiB: the multi-GB sparse files of these tests cost no memory.
+HASHED = 64 << 20
 
 
 def refused_untouched(args, inputs: list[Path], *expected: str, code: int = 1,
                       absent: tuple[Path, ...] = ()) -> str:
-    """Run ``args``: refused as :func:`assert_refused`, ``inputs`` unchanged, ``absent``
+    """Run ``args``: refused as :func:`helpers.one_line`, ``inputs`` unchanged, ``absent``
     (outputs) not created."""
-    before = {str(p): snapshot(p) if p.is_dir() else snapshot(p.parent).get(p.name)
-              for p in inputs}
-    line = assert_refused(run(args), *expected, code=code)
-    after = {str(p): snapshot(p) if p.is_dir() else snapshot(p.parent).get(p.name)
-             for p in inputs}
+    def state() -> dict:
+        return {str(p): snapshot(p, max_bytes=HASHED) if p.is_dir()
+                else snapshot(p.parent, max_bytes=HASHED).get(p.name) for p in inputs}
+
+    before = state()
+    line = one_line(invoke(args), *expected, code=code)
+    after = state()
     assert before == after
     for path in absent:
         assert not path.exists(), path
@@ -249,10 +181,10 @@ def test_max_pixels_flag(survey):
     refused_untouched(["check", survey, "--max-pixels", "1000"], [survey],
                       "img_0000.png: declares 64x48 pixels (3.07e3), more than --max-pixels 1e3")
     # ... and a limit of 5000 lets them through
-    result = run(["check", survey, "--max-pixels", "5000"])
+    result = invoke(["check", survey, "--max-pixels", "5000"])
     assert result.exit_code == 0, result.output
-    assert_refused(run(["check", survey, "--max-pixels", "0"]), "--max-pixels", code=2)
-    assert_refused(run(["check", survey, "--max-pixels", "many"]), "--max-pixels", code=2)
+    one_line(invoke(["check", survey, "--max-pixels", "0"]), "--max-pixels", code=2)
+    one_line(invoke(["check", survey, "--max-pixels", "many"]), "--max-pixels", code=2)
 
 
 # --------------------------------------------------------------------------------------------
@@ -280,7 +212,7 @@ def test_bytes_after_the_end_marker_are_valid(survey, tail, suffix):
         victim = _replace_image(survey, f"{VICTIM}.jpg", _jpeg_bytes(survey))
     clean = read_image(victim)
     _with_tail(victim, tail)
-    result = run(["check", survey])
+    result = invoke(["check", survey])
     assert result.exit_code == 0, result.output
     assert "corrupt" not in result.output
     np.testing.assert_array_equal(read_image(victim), clean)
@@ -302,7 +234,7 @@ def test_progressive_jpeg_with_restarts_thumbnail_and_tail(survey):
     data = buf.tobytes()
     plain.write_bytes(data[:2] + b"\xff\xe1" + struct.pack(">H", len(thumbnail) + 2)
                       + thumbnail + data[2:] + b"\xff\xd9 tail")
-    result = run(["check", survey])
+    result = invoke(["check", survey])
     assert result.exit_code == 0, result.output
     np.testing.assert_array_equal(read_image(plain), expected)
 
@@ -322,13 +254,13 @@ def test_truncated_files_are_still_refused(survey):
 def test_multi_gb_tail_in_fit_and_correct(survey, model, tmp_path):
     """A sparse 3 GB tail after IEND: fit and correct use the image as the clean one."""
     clean_out = tmp_path / "clean"
-    result = run(["correct", survey, "--model", model, "--out", clean_out])
+    result = invoke(["correct", survey, "--model", model, "--out", clean_out])
     assert result.exit_code == 0, result.output
     victim = survey / "images" / f"{VICTIM}.png"
     _with_tail(victim, 3 << 30)
     for args in (["fit", survey, "--mode", "pixel"],
                  ["correct", survey, "--model", model, "--out", tmp_path / "tail"]):
-        result = run([*args])
+        result = invoke([*args])
         assert result.exit_code == 0, result.output
         assert "Traceback" not in result.output
     assert (survey / "seacolour" / "model.npz").is_file()
@@ -362,7 +294,7 @@ def test_exif_orientation_is_ignored_with_one_warning(survey):
     other = survey / "images" / "img_0003.png"
     other.unlink()
     (survey / "images" / "img_0003.jpg").write_bytes(_jpeg_bytes(survey, exif_orientation=3))
-    result = run(["check", survey])
+    result = invoke(["check", survey])
     assert result.exit_code == 0, result.output
     assert result.output.count("EXIF orientation") == 1, result.output
     assert "is ignored" in result.output
@@ -554,19 +486,19 @@ print(json.dumps(out))
 
 
 @pytest.mark.slow
-def test_bombs_stay_under_2gb(simulated, tmp_path):
+def test_bombs_stay_under_2gb(small_sim, small_pixel_model, tmp_path):
     """Declared-size images, a 3 GB tail, model bombs: all within 2 GB of address space
     (a normal check, fit and correct of this survey pass under the same limit)."""
-    model = Path(shutil.copy(simulated[1], tmp_path / "model.npz"))
+    model = Path(shutil.copy(small_pixel_model, tmp_path / "model.npz"))
     cases: list[tuple[list[str], int, str]] = []
     for name, make in (("tiff", _bomb_tiff), ("png", _bomb_png)):
         root = tmp_path / name / "survey"
-        shutil.copytree(simulated[0], root)
+        shutil.copytree(small_sim.survey, root)
         bad = f"{make(root)}: declares"
         cases.append((["check", root], 1, bad))
         cases.append((["fit", root, "--mode", "pixel"], 1, bad))
     tail = tmp_path / "tail" / "survey"
-    shutil.copytree(simulated[0], tail)
+    shutil.copytree(small_sim.survey, tail)
     _with_tail(tail / "images" / f"{VICTIM}.png", 3 << 30)
     cases += [(["check", tail], 0, ""), (["fit", tail, "--mode", "pixel"], 0, ""),
               (["correct", tail, "--model", model, "--out", tmp_path / "out"], 0, "")]

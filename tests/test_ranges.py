@@ -6,18 +6,16 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from seacolour.ranges import (
+from seacolour.geometry import (
     MeshRanges,
     PixelGrid,
     Rasteriser,
     RayCaster,
     cast_view,
-    compute_ranges,
-    image_stem,
     interpolate_point_ranges,
     range_map,
-    read_ranges_summary,
 )
+from seacolour.ranges import compute_ranges, read_ranges_summary
 from seacolour.sfm import Camera, View, read_mesh, read_model, write_colmap_text, write_ply
 from seacolour.survey import (
     SurveyError,
@@ -26,6 +24,7 @@ from seacolour.survey import (
     write_image,
     write_range,
 )
+from seacolour.survey.images import image_stem
 
 
 def _plane(z=0.0, offset=(0.0, 0.0)):

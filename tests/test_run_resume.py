@@ -26,79 +26,34 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from helpers import one_line, refused, snapshot
 from seacolour.cli import app
 
 runner = CliRunner()
 
-SIZE = (64, 48)  # width, height of the survey the refusals are tried on
-N_IMAGES = 6
-
-
-@pytest.fixture(scope="module")
-def simulated(tmp_path_factory):
-    from seacolour.simulate import simulate_survey
-
-    return simulate_survey(tmp_path_factory.mktemp("run_resume") / "survey",
-                           n_images=N_IMAGES, size=SIZE, seed=0)
+# ``survey`` (conftest) is a private copy of a 6-image 64x48 simulated survey: the refusals
+# are tried on it.
 
 
 @pytest.fixture
-def survey(simulated, tmp_path) -> Path:
-    root = tmp_path / "survey"
-    shutil.copytree(simulated.survey, root)
-    return root
-
-
-@pytest.fixture
-def truth(simulated, tmp_path) -> Path:
+def truth(small_sim, tmp_path) -> Path:
     root = tmp_path / "truth"
-    shutil.copytree(simulated.truth, root)
+    shutil.copytree(small_sim.truth, root)
     return root
-
-
-def snapshot(folder: Path) -> dict[str, tuple]:
-    """Every path under ``folder``: files by size, mtime and content, folders by name."""
-    out: dict[str, tuple] = {}
-    for path in sorted(folder.rglob("*")):
-        rel = os.fsencode(path.relative_to(folder))
-        if path.is_dir():
-            out[rel] = ("dir",)
-        else:
-            st = path.stat()
-            out[rel] = (st.st_size, st.st_mtime_ns,
-                        hashlib.sha256(path.read_bytes()).hexdigest())
-    return out
 
 
 def untouched(files: dict[str, tuple]) -> dict[str, tuple]:
-    """A :func:`snapshot` for "nothing redone": the journals a rerun writes again (the same
-    record) by content only, every output by its mtime too."""
-    return {rel: value[2:] if rel.endswith(b".json") and os.path.basename(rel).startswith(
-        b".seacolour-") else value for rel, value in files.items()}
+    """A :func:`helpers.snapshot` for "nothing redone": the journals a rerun writes again
+    (the same record) by content only, every output by its mtime too."""
+    return {rel: value[2:] if rel.endswith(".json") and os.path.basename(rel).startswith(
+        ".seacolour-") else value for rel, value in files.items()}
 
 
-def one_line(result) -> str:
-    """The single ``error:`` line of a refused run (exit code 1, no traceback)."""
-    output = result.output
-    assert "Traceback" not in output, output
-    assert result.exit_code == 1, (result.exit_code, output, result.exception)
-    lines = [line for line in output.splitlines() if line.strip()]
-    assert len(lines) == 1, output
-    assert lines[0].startswith("error: "), output
-    return lines[0]
-
-
-def refused(tmp_path: Path, args: list, *expected: str) -> None:
+def refused_run(tmp_path: Path, args: list, *expected: str) -> None:
     """``run`` refuses with one line holding every ``expected`` text and writes nothing."""
     out = tmp_path / "run"
-    before = snapshot(tmp_path)
-    result = runner.invoke(app, ["-q", "run", *(str(a) for a in args), "--out", str(out),
-                                 "--mode", "pixel"])
-    line = one_line(result)
-    for text in expected:
-        assert text in line, (text, line)
+    refused(tmp_path, ["run", *args, "--out", out, "--mode", "pixel"], *expected)
     assert not out.exists()
-    assert snapshot(tmp_path) == before
 
 
 # --------------------------------------------------------------------------------------------
@@ -106,25 +61,25 @@ def refused(tmp_path: Path, args: list, *expected: str) -> None:
 # --------------------------------------------------------------------------------------------
 
 def test_truth_folder_missing(survey, tmp_path):
-    refused(tmp_path, [survey, "--truth", tmp_path / "nosuch"],
+    refused_run(tmp_path, [survey, "--truth", tmp_path / "nosuch"],
             "nosuch: ground truth folder does not exist")
 
 
 def test_truth_folder_not_from_the_simulator(survey, tmp_path):
     (tmp_path / "notes").mkdir()
-    refused(tmp_path, [survey, "--truth", tmp_path / "notes"],
+    refused_run(tmp_path, [survey, "--truth", tmp_path / "notes"],
             "notes: not a ground truth folder of `seacolour simulate` (no albedo/)")
 
 
 def test_truth_folder_missing_an_albedo(survey, truth, tmp_path):
     (truth / "albedo" / "img_0004.tif").unlink()
-    refused(tmp_path, [survey, "--truth", truth],
+    refused_run(tmp_path, [survey, "--truth", truth],
             "albedo/img_0004.tif: missing albedo file for image img_0004")
 
 
 def test_sfm_model_that_does_not_load(survey, tmp_path):
     (survey / "sfm" / "images.txt").write_text("1 garbage\n")
-    refused(tmp_path, [survey], "sfm")
+    refused_run(tmp_path, [survey], "sfm")
 
 
 def test_mesh_with_a_face_past_the_last_vertex(survey, tmp_path):
@@ -133,25 +88,25 @@ def test_mesh_with_a_face_past_the_last_vertex(survey, tmp_path):
     vertices, faces = read_mesh(survey / "mesh.ply")
     faces[0, 0] = len(vertices) + 5
     write_ply(survey / "mesh.ply", vertices, faces)
-    refused(tmp_path, [survey], "mesh.ply")
+    refused_run(tmp_path, [survey], "mesh.ply")
 
 
 def test_image_name_not_utf8(survey, tmp_path):
     images = os.fsencode(survey / "images")
     shutil.copy(os.path.join(images, b"img_0003.png"), os.path.join(images, b"img_\xff.png"))
-    refused(tmp_path, [survey], "img_\\xff.png: image file name is not valid UTF-8")
+    refused_run(tmp_path, [survey], "img_\\xff.png: image file name is not valid UTF-8")
 
 
 def test_one_image_survey(survey, tmp_path):
     for path in sorted((survey / "images").iterdir())[1:]:
         path.unlink()
-    refused(tmp_path, [survey], "images: 1 image; run needs at least 3")
+    refused_run(tmp_path, [survey], "images: 1 image; run needs at least 3")
 
 
 def test_two_images_cannot_be_evaluated(survey, tmp_path):
     for path in sorted((survey / "images").iterdir())[2:]:
         path.unlink()
-    refused(tmp_path, [survey], "images: 2 images; run needs at least 3 (the metrics need "
+    refused_run(tmp_path, [survey], "images: 2 images; run needs at least 3 (the metrics need "
             "surface points seen by 3 images)")
 
 
@@ -159,18 +114,18 @@ def test_one_image_survey_without_sfm(survey, tmp_path):
     shutil.rmtree(survey / "sfm")
     for path in sorted((survey / "images").iterdir())[1:]:
         path.unlink()
-    refused(tmp_path, [survey], "images: 1 image; run needs at least 2")
+    refused_run(tmp_path, [survey], "images: 1 image; run needs at least 2")
 
 
 def test_rig_file_missing(survey, tmp_path):
-    refused(tmp_path, [survey, "--rig", tmp_path / "rig.json"], "rig.json")
+    refused_run(tmp_path, [survey, "--rig", tmp_path / "rig.json"], "rig.json")
 
 
 def test_image_of_another_size(survey, tmp_path):
     from seacolour.survey import write_image
 
     write_image(survey / "images" / "img_0005.png", np.full((40, 64, 3), 0.3))
-    refused(tmp_path, [survey], "img_0005.png: image is 64x40 but the survey's images are "
+    refused_run(tmp_path, [survey], "img_0005.png: image is 64x40 but the survey's images are "
             "64x48")
 
 
@@ -222,7 +177,7 @@ def test_folder_of_something_else_refused(survey, tmp_path):
 
 def test_interrupted_run_continues(survey, tmp_path, monkeypatch):
     """Ctrl-C during the metrics: the rerun keeps the model and the corrected images."""
-    import seacolour.evaluate
+    import seacolour.stages.run  # the run stage's metrics step calls evaluate_survey
 
     out = tmp_path / "run"
     whole = _run(survey, tmp_path / "whole")
@@ -232,10 +187,10 @@ def test_interrupted_run_continues(survey, tmp_path, monkeypatch):
         raise KeyboardInterrupt
 
     with monkeypatch.context() as patch:
-        patch.setattr(seacolour.evaluate, "evaluate_survey", interrupted)
+        patch.setattr(seacolour.stages.run, "evaluate_survey", interrupted)
         result = _run(survey, out)
     assert result.exit_code == 130, result.output
-    kept = {p: snapshot(out)[p] for p in (b"model.npz", b"images/img_0003.png")}
+    kept = {p: snapshot(out)[p] for p in ("model.npz", "images/img_0003.png")}
     assert not (out / "metrics.json").exists()
     result = _run(survey, out)
     assert result.exit_code == 0, result.output

@@ -12,7 +12,7 @@ import pycolmap
 import pytest
 import tifffile
 
-from seacolour.ranges import RayCaster, cast_view
+from seacolour.geometry import RayCaster, cast_view
 from seacolour.sfm import read_mesh, read_model
 from seacolour.simulate import PRESETS, SimulationParams, simulate_survey, truth_dir
 from seacolour.simulate.render import (

@@ -12,7 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-from seacolour.ranges import RayCaster, cast_view
+from seacolour.geometry import RayCaster, cast_view
 from seacolour.sfm import read_mesh, read_model
 from seacolour.simulate import PRESETS, SimulationParams, simulate_survey
 from seacolour.simulate.render import (

@@ -10,18 +10,16 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from seacolour.evaluate import visible_points
-from seacolour.ranges import RayCaster, cast_view
+from seacolour.geometry import RayCaster, ViewCuller, cast_view, vertex_normals
 from seacolour.sfm import Camera, View, read_mesh, write_colmap_text, write_ply
 from seacolour.survey import SurveyError, write_image, write_range
 from seacolour.texture import (
     SurfaceColours,
-    ViewCuller,
     build_atlas,
     point_colours,
     texture_model,
     texture_survey,
     vertex_colours,
-    vertex_normals,
 )
 
 DOWN = Rotation.from_euler("x", 180, degrees=True).as_matrix()  # camera +z = world -z
@@ -201,7 +199,7 @@ def test_vertex_normals_are_unit_and_area_weighted():
 
 
 def test_culling_gives_exactly_the_visible_points(sim_survey):
-    from seacolour.texture import SurveyImages
+    from seacolour.survey.images import SurveyImages
 
     images = SurveyImages.open(sim_survey.survey, sim_survey.survey / "images")
     vertices, _ = read_mesh(sim_survey.survey / "mesh.ply")

@@ -16,7 +16,8 @@ import numpy as np
 
 from seacolour.errors import SeacolourError
 
-__all__ = ["check_choice", "check_int", "check_new_file", "check_positive_int", "check_target"]
+__all__ = ["check_choice", "check_int", "check_int_between", "check_new_file", "check_new_files",
+           "check_positive_int", "check_positive_number", "check_target"]
 
 
 def check_int(name: str, value: object, low: int) -> int:
@@ -28,6 +29,33 @@ def check_int(name: str, value: object, low: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
         raise SeacolourError(f"{name} must be an integer >= {low}, got {value!r}")
     return int(value)
+
+
+def check_int_between(name: str, value: object, low: int, high: int) -> int:
+    """``value`` as an ``int`` if it is an integer (not a bool) from ``low`` to ``high``.
+
+    >>> check_int_between("max_views", 8, 1, 255)
+    8
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) \
+            or not low <= value <= high:
+        raise SeacolourError(f"{name} must be an integer from {low} to {high}, got {value!r}")
+    return int(value)
+
+
+def check_positive_number(name: str, value: object) -> float:
+    """``value`` as a ``float`` if it is a finite number > 0.
+
+    >>> check_positive_number("scale", "2.5")
+    2.5
+    """
+    try:
+        number = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise SeacolourError(f"{name} must be a positive number, got {value!r}") from None
+    if not math.isfinite(number) or number <= 0:
+        raise SeacolourError(f"{name} must be a positive number, got {value!r}")
+    return number
 
 
 def check_positive_int(name: str, value: object) -> int:
@@ -52,6 +80,12 @@ def check_new_file(path: str | os.PathLike, overwrite: bool) -> None:
     """Refuse to replace an existing ``path`` unless ``overwrite``."""
     if Path(path).exists() and not overwrite:
         raise SeacolourError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
+
+
+def check_new_files(paths: Iterable[str | os.PathLike], overwrite: bool) -> None:
+    """Refuse to replace any existing one of ``paths`` unless ``overwrite`` (naming it)."""
+    for path in paths:
+        check_new_file(path, overwrite)
 
 
 def check_target(target_mean: float, target_std: float) -> tuple[float, float]:

@@ -70,7 +70,7 @@ from pathlib import Path
 
 import numpy as np
 
-from seacolour.checks import check_new_file
+from seacolour.checks import check_int, check_new_file
 from seacolour.errors import SeacolourError
 from seacolour.evaluate import evaluate_survey
 from seacolour.geometry import (
@@ -222,12 +222,6 @@ class VertexMap:
         return out.reshape(self.shape)
 
 
-def _check_min_views(min_views: object) -> None:
-    if isinstance(min_views, bool) or not isinstance(min_views, (int, np.integer)) \
-            or min_views < 2:
-        raise SeacolourError(f"min_views must be an integer >= 2, got {min_views!r}")
-
-
 def _fraction_lower(a: np.ndarray, b: np.ndarray) -> float:
     """Fraction of the entries finite in both where ``a < b`` (NaN when there are none)."""
     both = np.isfinite(a) & np.isfinite(b)
@@ -265,7 +259,7 @@ def region_variance(grid: VertexMap, stats: PointStats, min_views: int = DEFAULT
     if len(stats) != len(grid.cell):
         raise SeacolourError(f"stats has {len(stats)} points but the grid {len(grid.cell)} "
                              "vertices")
-    _check_min_views(min_views)
+    check_int("min_views", min_views, 2)
     counted = stats.count >= min_views
     per_vertex = stats.variance(ddof=1)
     variance = grid.mean(per_vertex.mean(axis=1), counted)
@@ -641,7 +635,7 @@ def consistency_survey(survey: str | os.PathLike,
         Bad arguments, or an output file that exists (without ``overwrite``).
     """
     sets = _check_sets(image_sets)
-    _check_min_views(min_views)
+    check_int("min_views", min_views, 2)
     if isinstance(map_cells, bool) or not isinstance(map_cells, (int, np.integer)) \
             or not 4 <= map_cells <= 4096:
         raise SeacolourError(f"map_cells must be an integer from 4 to 4096, got {map_cells!r}")

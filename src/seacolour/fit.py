@@ -1008,7 +1008,7 @@ def fit_attenuation(stats: SurveyStats, *, share: str = "image",
         corrupts Eq. 22: :math:`\sigma_x(d) = (\mu_x(d) - c) \sigma_R` then overstates the
         spread far away and understates it close up, so corrected contrast drifts with
         range (measured on the simulator: the contrast error halves with ``c >= 0``, see
-        the README). Pass e.g. ``(-1, 1)`` for images with a black level subtracted too
+        docs/correction.md). Pass e.g. ``(-1, 1)`` for images with a black level subtracted too
         far.
     min_count : int, optional
         Least range samples per cell.

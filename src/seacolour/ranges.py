@@ -62,10 +62,8 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.checks import check_positive_number
 from seacolour.errors import SeacolourError
-
-# Hits, PixelGrid, Rasteriser, RayCaster, cast_view and range_map moved to seacolour.geometry
-# (#15): still importable from here (tests, benchmarks).
 from seacolour.geometry import (
     ENGINES,
     MeshRanges,
@@ -76,12 +74,6 @@ from seacolour.geometry import (
     point_residual,
     points_in_view,
 )
-from seacolour.geometry import Hits as Hits
-from seacolour.geometry import PixelGrid as PixelGrid
-from seacolour.geometry import Rasteriser as Rasteriser
-from seacolour.geometry import RayCaster as RayCaster
-from seacolour.geometry import cast_view as cast_view
-from seacolour.geometry import range_map as range_map
 from seacolour.guard import output_lock
 from seacolour.journal import Journal, file_digest, fingerprint
 from seacolour.layout import RANGES_JOURNAL, RANGES_JSON, SurveyLayout
@@ -184,16 +176,6 @@ class RangesResult:
     def units(self) -> str:
         """``"metres"`` or ``"model units"``."""
         return "metres" if self.units_metric else "model units"
-
-
-def _check_positive(name: str, value: float) -> float:
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        raise SeacolourError(f"{name} must be a positive number, got {value!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise SeacolourError(f"{name} must be a positive number, got {value!r}")
-    return value
 
 
 def _check_scaled_extent(scale: float, factor: float, views: Sequence[View],
@@ -352,7 +334,7 @@ def compute_ranges(survey_root: str | os.PathLike, *, sfm: str | os.PathLike | N
     if method is not None and method not in RANGE_METHODS:
         raise SeacolourError(f"method must be one of {', '.join(RANGE_METHODS)}, got {method!r}")
     if scale is not None:
-        scale = _check_positive("scale", scale)
+        scale = check_positive_number("scale", scale)
     scheduler = Scheduler.of(scheduler, workers)
     if engine not in ENGINES:
         raise SeacolourError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")

@@ -69,6 +69,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seacolour.checks import check_int_between, check_new_files
 from seacolour.errors import SeacolourError
 from seacolour.geometry import (
     RANGE_TOLERANCE,
@@ -116,8 +117,6 @@ __all__ = [
     "texture_survey",
     "vertex_colours",
 ]
-# Moved to seacolour.geometry (ImageLoader, ViewCuller, vertex_normals, visible_samples) and
-# seacolour.survey.images (SurveyImages) (#15): still importable from here.
 
 
 # --------------------------------------------------------------------------------------------
@@ -233,13 +232,6 @@ def _robust_mean(weights: np.ndarray, colours16: np.ndarray) -> np.ndarray:
     return out
 
 
-def _check_max_views(max_views: int) -> int:
-    if isinstance(max_views, bool) or not isinstance(max_views, (int, np.integer)) \
-            or not 1 <= max_views <= 255:
-        raise SeacolourError(f"max_views must be an integer from 1 to 255, got {max_views!r}")
-    return int(max_views)
-
-
 def point_colours(points: np.ndarray, normals: np.ndarray | None, views: Sequence[View],
                   image_loader: ImageLoader, *, max_views: int = DEFAULT_MAX_VIEWS,
                   tolerance: float = RANGE_TOLERANCE, progress: Progress | None = None,
@@ -275,7 +267,7 @@ def point_colours(points: np.ndarray, normals: np.ndarray | None, views: Sequenc
     SurfaceColours
     """
     points = np.asarray(points, dtype=np.float64)
-    max_views = _check_max_views(max_views)
+    max_views = check_int_between("max_views", max_views, 1, 255)
     culler = ViewCuller(points, tolerance)  # validates points
     if normals is not None:
         normals = np.asarray(normals, dtype=np.float32)
@@ -640,15 +632,6 @@ def _output_files(out: Path) -> list[Path]:
     return [out]
 
 
-def check_new_files(paths: Sequence[Path], overwrite: bool) -> None:
-    """Refuse to replace existing files unless ``overwrite`` (ValueError naming the file)."""
-    if overwrite:
-        return
-    for path in paths:
-        if path.exists():
-            raise SeacolourError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
-
-
 
 def _texels_per_unit(views: Sequence[View], loader_ranges: Callable[[View], np.ndarray],
                      area: float, texture_size: int | None) -> float:
@@ -740,7 +723,7 @@ def texture_model(survey: str | os.PathLike, images_dir: str | os.PathLike,
     """
     out = Path(out)
     files = _output_files(out)
-    max_views = _check_max_views(max_views)
+    max_views = check_int_between("max_views", max_views, 1, 255)
     if texture_size is not None and (isinstance(texture_size, bool)
                                      or not isinstance(texture_size, (int, np.integer))
                                      or not 16 <= texture_size <= 16384):

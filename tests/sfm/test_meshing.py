@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from seacolour.ranges import RayCaster, compute_ranges, point_residual
+from seacolour.geometry import RayCaster, point_residual
+from seacolour.ranges import compute_ranges
 from seacolour.sfm import read_mesh, read_model
 from seacolour.sfm.meshing import (
     build_mesh,

@@ -34,7 +34,7 @@ from urllib.parse import quote
 import numpy as np
 
 import seacolour
-from seacolour.checks import check_new_file
+from seacolour.checks import check_new_files
 from seacolour.consistency import later_pairs
 from seacolour.errors import SeacolourError
 from seacolour.guard import check_output, check_output_folder
@@ -734,7 +734,7 @@ def write_report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None =
     index = out / REPORT_NAME
     # Early, before any work: the files every report writes (the others are checked once
     # the page knows them, still before anything is written).
-    _check_new([index, *(out / "assets" / name for name in STATIC_FILES)], overwrite)
+    check_new_files([index, *(out / "assets" / name for name in STATIC_FILES)], overwrite)
     if max_triangles < 1:
         raise SeacolourError(f"max_triangles must be at least 1, got {max_triangles!r}")
     metrics_path, model_path = RunLayout(run_dir).metrics, RunLayout(run_dir).model
@@ -776,16 +776,10 @@ def write_report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None =
         nav="".join(f'<a href="#{ident}">{_e(title)}</a>' for ident, title, _ in sections),
         sections="\n".join(_section(*s) for s in sections),
         scripts="\n".join(f'<script src="{_src(s)}"></script>' for s in page.scripts))
-    _check_new([index, *(out / rel for rel in page.assets)], overwrite)
+    check_new_files([index, *(out / rel for rel in page.assets)], overwrite)
     for rel, data in page.assets.items():  # the page last: it never points at missing files
         _write(out / rel, data)
     return _write(index, text.encode("utf-8"))
-
-
-def _check_new(paths: Iterable[Path], overwrite: bool) -> None:
-    """Refuse (without ``overwrite``) to replace any file the report would write."""
-    for path in paths:
-        check_new_file(path, overwrite)
 
 
 def _write(path: Path, data: bytes) -> Path:
