@@ -13,7 +13,10 @@ from __future__ import annotations
 
 import hashlib
 import os
-from collections.abc import Iterable
+import signal
+import subprocess
+import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from typer.testing import CliRunner, Result
@@ -103,3 +106,27 @@ def refused(folder: Path, args: Iterable[object], *expected: str, code: int = 1)
     line = one_line(invoke(args), *expected, code=code)
     assert snapshot(folder) == before, [str(a) for a in args]
     return line
+
+
+def kill_when(command: list[str], ready: Callable[[], bool], *, cwd: Path | None = None,
+              timeout: float = 120.0) -> None:
+    """Start ``command`` and SIGKILL it as soon as ``ready()`` holds (polled every 5 ms);
+    fail if it ends first or ``timeout`` seconds pass."""
+    process = subprocess.Popen(command, cwd=cwd, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE)
+    deadline = time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline and process.poll() is None:
+            if ready():
+                process.send_signal(signal.SIGKILL)
+                break
+            time.sleep(0.005)
+        process.wait(timeout=timeout)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+        stderr = process.stderr.read().decode()
+        process.stderr.close()
+    assert process.returncode == -signal.SIGKILL, \
+        f"the stage finished before it could be killed: {stderr}"

@@ -1,13 +1,12 @@
 """Interrupted per-image stages resume: SIGKILL part way, rerun, same result as one run."""
 
 import shutil
-import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
+from helpers import kill_when
 from seacolour.journal import Journal, fingerprint, read_skipped
 from seacolour.pipeline import fit_survey
 from seacolour.simulate import simulate_survey
@@ -42,20 +41,8 @@ def big_survey(tmp_path_factory):
 
 def _run_killed(args, watch, pattern, after):
     """Start the CLI, SIGKILL it once ``after`` outputs exist; return how many there were."""
-    proc = subprocess.Popen([sys.executable, "-m", "seacolour", "-q", *args],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 120
-    try:
-        while time.monotonic() < deadline and proc.poll() is None:
-            if watch.is_dir() and len(list(watch.glob(pattern))) >= after:
-                proc.send_signal(signal.SIGKILL)
-                break
-            time.sleep(0.005)
-        proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == -signal.SIGKILL, "the stage finished before it could be killed"
+    kill_when([sys.executable, "-m", "seacolour", "-q", *args],
+              lambda: watch.is_dir() and len(list(watch.glob(pattern))) >= after)
     return len(list(watch.glob(pattern)))
 
 

@@ -16,17 +16,15 @@ import json
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from helpers import one_line, refused, snapshot
+from helpers import kill_when, one_line, refused, snapshot
 from seacolour.cli import app
 
 runner = CliRunner()
@@ -286,21 +284,8 @@ def _command(survey: Path) -> list[str]:
 def _run_killed(survey: Path, cwd: Path, files: int) -> None:
     """Start ``run`` and SIGKILL it once the run folder holds ``files`` files."""
     out = cwd / "run"
-    process = subprocess.Popen(_command(survey), cwd=cwd, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE)
-    try:
-        while process.poll() is None:
-            if out.is_dir() and sum(1 for p in out.rglob("*") if p.is_file()) >= files:
-                process.send_signal(signal.SIGKILL)
-                break
-            time.sleep(0.005)
-        process.wait(timeout=120)
-    finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
-    assert process.returncode == -signal.SIGKILL, process.stderr.read().decode()
-    process.stderr.close()
+    kill_when(_command(survey), lambda: out.is_dir()
+              and sum(1 for p in out.rglob("*") if p.is_file()) >= files, cwd=cwd)
 
 
 @pytest.mark.slow
