@@ -130,3 +130,15 @@ def kill_when(command: list[str], ready: Callable[[], bool], *, cwd: Path | None
         process.stderr.close()
     assert process.returncode == -signal.SIGKILL, \
         f"the stage finished before it could be killed: {stderr}"
+
+
+def mesh_as_obj(survey: Path) -> Path:
+    """Replace a survey's ``mesh.ply`` by the same mesh as ``mesh.obj``; its path."""
+    import trimesh
+
+    from seacolour.sfm.mesh import read_mesh
+
+    vertices, faces = read_mesh(survey / "mesh.ply")
+    (survey / "mesh.ply").unlink()
+    trimesh.Trimesh(vertices, faces, process=False).export(survey / "mesh.obj")
+    return survey / "mesh.obj"

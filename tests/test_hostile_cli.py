@@ -9,6 +9,7 @@ shows the traceback of an unexpected error, and plots draw empty or constant dat
 
 from __future__ import annotations
 
+import re
 import shutil
 import struct
 import subprocess
@@ -21,7 +22,7 @@ import pytest
 from typer.testing import CliRunner
 
 from helpers import SMALL_SIZE as SIZE  # width, height
-from helpers import invoke, one_line, refused, snapshot
+from helpers import invoke, mesh_as_obj, one_line, refused, snapshot
 from seacolour.cli import app
 
 runner = CliRunner()
@@ -140,21 +141,32 @@ def test_constant_images_refused_by_consistency_and_evaluate(value, survey):
                             survey.parent / "maps"], *expected)
 
 
-def test_constant_images_refused_by_run(survey):
-    _flatten_images(survey, 0)
-    before = snapshot(survey)
-    result = invoke(["run", survey, "--out", survey.parent / "run", "--mode", "pixel",
-                     "--no-report"])
-    assert "Traceback" not in result.output and "log-scaled" not in result.output
-    assert result.exit_code == 1, result.output
-    error = [line for line in result.output.splitlines() if line.startswith("error:")]
-    assert len(error) == 1, result.output
-    # refused by the fit, before any model or image is written
-    assert "images: every image is one constant value (mean R/G/B 0 / 0 / 0" in error[0]
-    assert snapshot(survey) == before and not (survey.parent / "run").exists()
-    result = invoke(["fit", survey, "--out", survey.parent / "m.npz"])
-    assert result.exit_code == 1 and "every image is one constant value" in result.output
-    assert not (survey.parent / "m.npz").exists()
+@pytest.mark.parametrize("value", [0, 255], ids=["black", "saturated"])
+@pytest.mark.parametrize("report", ["--report", "--no-report"])
+def test_constant_images_refused_by_run(value, report, survey):
+    _flatten_images(survey, value)
+    # refused by the raw images' metrics, the first step: before any model or image is
+    # written (and long before a plot could meet the constant data)
+    refused(survey.parent, ["run", survey, "--out", survey.parent / "run", "--mode", "pixel",
+                            report],
+            f"{survey / 'images'}: all 6 images are constant (no spatial variance)")
+    mean = "0 / 0 / 0" if value == 0 else "1 / 1 / 1"
+    refused(survey.parent, ["fit", survey, "--out", survey.parent / "m.npz"],
+            f"{survey / 'images'}: every image is one constant value (mean R/G/B {mean}")
+
+
+def test_nearly_constant_images_refused_by_run_before_the_fit(survey):
+    """One barely lit pixel per image: the fit would take them, the metrics cannot; run
+    refuses them before it fits or corrects anything."""
+    import cv2
+
+    for k, path in enumerate(sorted((survey / "images").glob("*.png"))):
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        image[:] = 0
+        image[k, 2 * k] = 16
+        cv2.imwrite(str(path), image)
+    refused(survey.parent, ["run", survey, "--out", survey.parent / "run", "--mode", "pixel"],
+            f"{survey / 'images'}: all 6 images are constant (no spatial variance)")
 
 
 @pytest.mark.slow
@@ -337,6 +349,21 @@ def test_no_native_or_library_lines_on_stderr(survey):
         "out of range(0))"], done.stderr  # tifffile logged "invalid offset to first page"
 
 
+@pytest.mark.slow
+def test_no_colmap_lines_on_stderr(survey, tmp_path):
+    """COLMAP's glog lines (``E20261217 17:14:35.797629 ... sfm.cc:310] Failed to create any
+    sparse model`` on 6 tiny images that do not match) never reach stderr: our warning and
+    the one error line do."""
+    images_only = tmp_path / "new"
+    shutil.copytree(survey / "images", images_only / "images")
+    done = subprocess.run([sys.executable, "-m", "seacolour", "-q", "sfm", str(images_only)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 1, done.stderr
+    assert not re.search(r"^[IWEF]\d{4,8} \d\d:", done.stderr, re.M), done.stderr
+    errors = [line for line in done.stderr.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and "images registered" in errors[0], done.stderr
+
+
 def test_native_stderr_filter_relays_everything_else():
     code = ("import os, sys\n"
             "from seacolour.cli import native_stderr_filtered\n"
@@ -346,6 +373,7 @@ def test_native_stderr_filter_relays_everything_else():
             "    print('kept 2', file=sys.stderr, flush=True)\n"
             "    os.write(2, b'partial')\n"
             "    os.write(2, b' line\\nW1217 11:30:00.123456 42 x.cc:1] glog\\n')\n"
+            "    os.write(2, b'E20261217 17:14:35.797629 1405 sfm.cc:310] glog 0.7\\n')\n"
             "print('after', file=sys.stderr)\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=120)
@@ -371,6 +399,13 @@ CHOICE_FLAGS = [
     (["ranges", "{s}"], "--scheduler"), (["sfm", "{s}"], "--matcher"), (["sfm", "{s}"], "--mesh"),
     (["simulate", "{t}/new"], "--preset"), (["texture", "{s}", "--images", "{s}/images",
                                              "--out", "{t}/t.ply"], "--scheduler"),
+    (["fit", "{s}"], "--lighting"), (["run", "{s}", "--out", "{t}/run"], "--lighting"),
+    (["run", "{s}", "--out", "{t}/run"], "--scheduler"), (["sfm", "{s}"], "--scheduler"),
+    (["run", "{s}", "--out", "{t}/run"], "--bayer"),
+    (["correct", "{s}", "--model", "{t}/m.npz", "--out", "{t}/out"], "--bayer"),
+    (["evaluate", "{s}", "--images", "{s}/images"], "--bayer"),
+    (["consistency", "{s}", "--images", "{s}/images", "--out", "{t}/maps"], "--bayer"),
+    (["report", "{t}/run"], "--bayer"), (["sfm", "{s}"], "--bayer"),
 ]
 
 
@@ -392,6 +427,7 @@ def test_choice_flag_bad_value_is_a_usage_error(args, flag, tmp_path):
     ("fit", "--exposure", ("exif", "tracks", "off")),
     ("ranges", "--engine", ("raster", "embree")),
     ("sfm", "--matcher", ("sequential", "exhaustive", "spatial")),
+    ("fit", "--lighting", ("auto", "strobes", "sun", "both")),
 ])
 def test_help_lists_the_choices(command, flag, choices):
     result = runner.invoke(app, [command, "--help"], env={"COLUMNS": "400"})
@@ -467,6 +503,25 @@ def test_bare_value_error_keeps_its_line_and_shows_traceback_with_verbose(survey
         "error: operands could not be broadcast together"
     result = invoke(["-v", "fit", survey], quiet=False)
     assert result.exit_code == 1 and "Traceback" in result.output
+
+
+@pytest.mark.parametrize(("error", "expected"), [
+    (PermissionError(13, "Permission denied", "/data/survey/images/a.png"),
+     "error: /data/survey/images/a.png: Permission denied"),
+    (OSError(18, "Invalid cross-device link", "/a/x", None, "/b/x"),
+     "error: /a/x: Invalid cross-device link (/b/x)"),
+    (NotADirectoryError(20, "Not a directory", b"/raw/\xff"),
+     "error: /raw/\\xff: Not a directory"),
+])
+def test_an_os_error_names_its_path_first_without_errno(survey, monkeypatch, error, expected):
+    import seacolour.pipeline
+
+    def fails(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr(seacolour.pipeline, "fit_survey", fails)
+    line = one_line(invoke(["fit", survey]))
+    assert line == expected and "Errno" not in line
 
 
 def test_input_errors_stay_one_line_with_verbose(survey):
@@ -574,3 +629,42 @@ def test_an_output_that_is_no_regular_file_is_not_replaced(survey, tmp_path):
 def test_an_image_set_needs_a_name_before_the_equals_sign(survey):
     refused(survey.parent, ["consistency", survey, "--images", f"={survey / 'images'}", "--out",
                             survey.parent / "maps"], "no set name before '='")
+
+
+# --------------------------------------------------------------------------------------------
+# Found by the audit of issue 14
+# --------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("folder", ["images", "ranges", "sfm"])
+@pytest.mark.parametrize("kind", ["file", "looping link", "broken link"])
+def test_a_contract_folder_that_is_no_folder_is_named(survey, folder, kind):
+    """A file (or a dangling link) where images/, ranges/ or sfm/ belongs is named, not
+    taken for a survey without range maps or without a model."""
+    path = survey / folder
+    shutil.rmtree(path)
+    if kind == "file":
+        path.write_text("not a folder")
+        expected = f"{path}: exists and is not a folder"
+    else:
+        path.symlink_to(survey / "loop" if kind == "looping link" else survey / "gone")
+        if kind == "looping link":
+            (survey / "loop").symlink_to(path)
+        expected = f"{path}: a broken or looping link, not a folder"
+    for args in (["check", survey], ["fit", survey, "--mode", "greyworld", "--out",
+                                     survey.parent / "m.npz"]):
+        refused(survey.parent, args, expected)
+
+
+def test_an_obj_mesh_that_is_no_text_is_named(survey):
+    obj = mesh_as_obj(survey)
+    assert invoke(["check", survey]).exit_code == 0
+    text = obj.read_bytes()
+    obj.write_bytes(text[:100] + b"\xff\xfe binary" + text[100:])
+    for args in _mesh_commands(survey):
+        if args[0] != "ranges":  # (ranges --overwrite would find the same)
+            refused(survey.parent, args, f"{obj}: not a text OBJ file (byte 100 is not UTF-8)")
+    obj.write_bytes(text)
+    with open(obj, "ab") as f:  # a NUL tail: trimesh would read all of it into memory
+        f.truncate(len(text) + (1 << 30))
+    refused(survey.parent, ["check", survey], f"{obj}: not a text OBJ file (byte {len(text)} "
+                                              "is NUL)")

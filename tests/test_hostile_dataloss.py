@@ -410,3 +410,102 @@ def test_lock_holder_record(tmp_path):
     with output_lock(folder, "fit"):
         (folder / "result.txt").write_text("kept")
     assert [p.name for p in folder.iterdir()] == ["result.txt"]
+
+
+# --- found by the audit of issue 14 ----------------------------------------------------------
+
+def test_a_locked_folder_refuses_report(work):
+    out = work / "rep"
+    holder = _hold(out, "report")
+    try:
+        refused(work, ["report", work / "run", "--out", out],
+                f"{out}: in use by another seacolour job (pid {holder.pid}, report")
+    finally:
+        _release(holder)
+    assert cli("report", work / "run", "--out", out).exit_code == 0
+    assert (out / "index.html").is_file() and not (out / LOCK_NAME).exists()
+
+
+def _stages_that_write(work: Path) -> dict[str, list]:
+    s = work / "survey"
+    return {
+        "fit": ["fit", s, "--mode", "pixel", "--out", work / "new" / "m.npz"],
+        "ranges": ["ranges", s, "--overwrite", "--scheduler", "synchronous"],
+        "evaluate": ["evaluate", s, "--images", s / "images", "--json", work / "new" / "m.json"],
+        "texture": ["texture", s, "--images", s / "images", "--out", work / "new" / "t.ply"],
+        "consistency": ["consistency", s, "--images", s / "images", "--out", work / "new"],
+        "report": ["report", work / "run", "--out", work / "new"],
+        "simulate": ["simulate", work / "new", "--n-images", "2", "--size", "16x12"],
+    }
+
+
+@pytest.mark.parametrize("stage", ["fit", "ranges", "evaluate", "texture", "consistency",
+                                   "report", "simulate"])
+def test_disk_full_names_the_file_in_every_stage(work, stage, monkeypatch):
+    """A write that fails with ENOSPC (when the data are in the temporary file, before the
+    rename): one line naming the destination, no "[Errno 28]", no temporary left."""
+    from seacolour.survey.io import TEMP_PREFIX
+
+    chmod = os.chmod
+
+    def full(path, mode, *args, **kwargs):
+        if os.path.basename(path).startswith(TEMP_PREFIX):
+            raise OSError(28, "No space left on device")
+        return chmod(path, mode, *args, **kwargs)
+
+    monkeypatch.setattr(os, "chmod", full)
+    survey = snapshot(work / "survey", max_bytes=0) if stage == "ranges" else None
+    before = snapshot(work)
+    result = cli(*_stages_that_write(work)[stage])
+    # (a stage that ran before its write failed may have warned about the survey first)
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, result.output
+    line = errors[0]
+    assert line.endswith(": cannot write (No space left on device)"), line
+    assert "Errno" not in line and line.startswith(f"error: {work}"), line
+    assert not [p for p in work.rglob(f"{TEMP_PREFIX}*")]
+    if stage == "ranges":  # its outputs are the survey's range maps: none replaced
+        after = snapshot(work / "survey", max_bytes=0)
+        assert {k: v for k, v in after.items() if not k.startswith("seacolour")} == \
+            {k: v for k, v in survey.items() if not k.startswith("seacolour")}
+    else:
+        assert snapshot(work) == before
+
+
+def test_a_file_where_a_folder_belongs_in_every_command(work):
+    s = work / "survey"
+    afile = work / "afile"
+    afile.write_text("not a folder")
+    cases = [
+        (["report", afile], f"{afile}: is a file, not a run folder"),
+        (["evaluate", s, "--images", afile], f"{afile}: is a file, not an images folder"),
+        (["texture", s, "--images", afile, "--out", work / "t.ply"],
+         f"{afile}: is a file, not an images folder"),
+        (["consistency", s, "--images", afile, "--out", work / "maps"],
+         f"{afile}: is a file, not an images folder"),
+        (["evaluate", s, "--images", s / "images", "--truth", afile],
+         f"{afile}: is a file, not a ground truth folder"),
+        (["evaluate", s, "--images", s / "images", "--truth", work / "nosuch"],
+         f"{work / 'nosuch'}: ground truth folder does not exist"),
+        (["evaluate", s, "--images", s / "images", "--truth", s],
+         f"{s}: not a ground truth folder of `seacolour simulate` (no albedo/)"),
+        (["run", s, "--out", work / "r", "--truth", afile],
+         f"{afile}: is a file, not a ground truth folder"),
+        # refused before the evaluation, not after it
+        (["evaluate", s, "--images", s / "images", "--json", afile / "m.json"],
+         f"{afile}: exists and is not a folder"),
+        (["simulate", afile], f"{afile}: exists and is not a folder"),
+        (["simulate", afile / "new"], f"{afile}: exists and is not a folder"),
+        (["ranges", afile], f"{afile}: is a file, not a survey folder"),
+        (["sfm", afile], f"{afile}: is a file, not a survey folder"),
+        (["texture", afile, "--images", s / "images", "--out", work / "t.ply"],
+         f"{afile}: is a file, not a survey folder"),
+        (["evaluate", afile, "--images", s / "images"], f"{afile}: is a file, not a survey folder"),
+        (["consistency", afile, "--images", s / "images", "--out", work / "maps"],
+         f"{afile}: is a file, not a survey folder"),
+        (["run", afile, "--out", work / "r"], f"{afile}: is a file, not a survey folder"),
+    ]
+    for args, expected in cases:
+        line = refused(work, args, expected)
+        assert "Errno" not in line, line

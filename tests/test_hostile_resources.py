@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 
 from helpers import SMALL_SIZE as SIZE  # width, height of the simulated survey
-from helpers import invoke, one_line, snapshot
+from helpers import invoke, mesh_as_obj, one_line, snapshot
 
 VICTIM = "img_0002"  # the image (and range map) the cases replace
 
@@ -269,6 +269,143 @@ def test_multi_gb_tail_in_fit_and_correct(survey, model, tmp_path):
 
 
 # --------------------------------------------------------------------------------------------
+# Odd sizes under --max-pixels: a real, decodable 9000x9000 image (8.1e7 pixels, 236 kB) in
+# a 64x48 survey is named from its header, in every stage, before anything is decoded
+# --------------------------------------------------------------------------------------------
+
+ODD = (9000, 9000)  # width, height: under the default --max-pixels 1e8
+
+
+def png_of_zeros(width: int, height: int) -> bytes:
+    """A complete, valid 8-bit RGB PNG of black pixels (deflate keeps it small)."""
+    packer = zlib.compressobj(9)
+    row = bytes(1 + 3 * width)  # filter byte 0, then the row's samples
+    idat = b"".join([packer.compress(row) for _ in range(height)] + [packer.flush()])
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", idat)
+            + _chunk(b"IEND", b""))
+
+
+@pytest.fixture(scope="module")
+def odd_png() -> bytes:
+    return png_of_zeros(*ODD)
+
+
+def sparse_npy(path: Path, width: int, height: int) -> Path:
+    """A ``.npy`` float64 range map of ``width`` x ``height``, its data a sparse hole (the
+    file is as large as declared, and costs no disk)."""
+    with open(path, "wb") as f:
+        np.lib.format.write_array_header_1_0(
+            f, {"descr": "<f8", "fortran_order": False, "shape": (height, width)})
+        f.truncate(f.tell() + width * height * 8)
+    return path
+
+
+def _survey_stages(root: Path, model: Path) -> dict[str, list]:
+    """Every stage that reads the survey's own images; outputs beside it."""
+    tmp = root.parent
+    return {"fit": ["fit", root, "--mode", "pixel", "--out", tmp / "m.npz"],
+            "correct": ["correct", root, "--model", model, "--out", tmp / "out"],
+            "run": ["run", root, "--out", tmp / "run", "--mode", "pixel"]}
+
+
+def _set_stages(root: Path, images: Path, tmp: Path | None = None) -> dict[str, list]:
+    """Every stage that reads an image set of the survey (``--images``); outputs in
+    ``tmp`` (default: beside the survey)."""
+    tmp = root.parent if tmp is None else tmp
+    return {"evaluate": ["evaluate", root, "--images", images, "--json", tmp / "m.json"],
+            "texture": ["texture", root, "--images", images, "--out", tmp / "t.ply"],
+            "consistency": ["consistency", root, "--images", images, "--out", tmp / "maps"]}
+
+
+def _outputs(root: Path) -> tuple[Path, ...]:
+    tmp = root.parent
+    return (root / "seacolour", tmp / "m.npz", tmp / "out", tmp / "run", tmp / "m.json",
+            tmp / "t.ply", tmp / "maps")
+
+
+@pytest.mark.parametrize("stem", ["img_0000", VICTIM], ids=["first", "later"])
+def test_an_odd_image_size_is_named_from_its_header(survey, model, odd_png, stem):
+    odd = survey / "images" / f"{stem}.png"
+    odd.write_bytes(odd_png)
+    w, h = SIZE
+    refused_untouched(["check", survey], [survey, model],
+                      f"{survey / 'images'}: images differ in size ({w}x{h}, 9000x9000): "
+                      f"{stem}.png is 9000x9000, most are {w}x{h}", absent=_outputs(survey))
+    for args in _survey_stages(survey, model).values():
+        refused_untouched(args, [survey, model], f"{odd}: image is 9000x9000 but the survey's "
+                          f"images are {w}x{h}", absent=_outputs(survey))
+    refused_untouched(["ranges", survey, "--overwrite"], [survey, model],
+                      f"{odd}: image is 9000x9000 but its camera in {survey / 'sfm'} is "
+                      f"{w}x{h}", absent=_outputs(survey))
+    refused_untouched(["sfm", survey, "--overwrite"], [survey, model],
+                      f"{survey / 'images'}: images differ in size", f"9000x9000 ({stem}.png)",
+                      absent=_outputs(survey))
+
+
+def test_an_odd_image_in_an_image_set_is_named_from_its_header(survey, odd_png, tmp_path):
+    images = tmp_path / "corrected"
+    shutil.copytree(survey / "images", images)
+    (images / "img_0000.png").write_bytes(odd_png)
+    w, h = SIZE
+    for args in _set_stages(survey, images).values():
+        refused_untouched(args, [survey, images], f"{images / 'img_0000.png'}: image is "
+                          f"9000x9000 but its camera is {w}x{h}", absent=_outputs(survey))
+
+
+def test_an_odd_range_map_size_is_named_from_its_header(survey, model):
+    (survey / "ranges" / f"{VICTIM}.tif").unlink()
+    odd = sparse_npy(survey / "ranges" / f"{VICTIM}.npy", *ODD)
+    w, h = SIZE
+    expected = f"{odd}: range map is 9000x9000 but image {VICTIM}.png is {w}x{h}"
+    refused_untouched(["check", survey], [survey, model], expected, absent=_outputs(survey))
+    for args in _survey_stages(survey, model).values():
+        refused_untouched(args, [survey, model], expected, absent=_outputs(survey))
+    args = _set_stages(survey, survey / "images")["evaluate"]
+    refused_untouched(args, [survey, model], f"{odd}: range map is 9000x9000 but its camera is "
+                      f"{w}x{h}", absent=_outputs(survey))
+
+
+def test_an_odd_albedo_size_is_named_from_its_header(small_sim, survey, tmp_path):
+    truth = Path(shutil.copytree(small_sim.truth, tmp_path / "truth"))
+    victim = truth / "albedo" / f"{VICTIM}.tif"
+    victim.write_bytes(tiff_declaring(*ODD))  # 291 bytes declaring 8.1e7 pixels
+    w, h = SIZE
+    refused_untouched(["evaluate", survey, "--images", survey / "images", "--truth", truth,
+                       "--json", tmp_path / "m.json"], [survey, truth],
+                      f"{victim}: albedo is 9000x9000 but its camera is {w}x{h}",
+                      absent=(tmp_path / "m.json",))
+
+
+@pytest.fixture
+def run_folder(survey, tmp_path) -> Path:
+    """A ``run`` folder of the survey (pixel mode, no report)."""
+    from seacolour.pipeline import run_survey
+
+    run_survey(survey, tmp_path / "run", mode="pixel", report=False)
+    return tmp_path / "run"
+
+
+def test_report_leaves_out_an_odd_corrected_image_undecoded(survey, run_folder, odd_png,
+                                                            monkeypatch):
+    import seacolour.report
+
+    (run_folder / "images" / "img_0000.png").write_bytes(odd_png)  # a picked example
+    decoded = []
+    read = seacolour.report.read_image
+    monkeypatch.setattr(seacolour.report, "read_image",
+                        lambda path, *a, **k: decoded.append(Path(path).name) or read(path, *a,
+                                                                                      **k))
+    before = snapshot(survey)
+    result = invoke(["report", run_folder, "--survey", survey])
+    assert result.exit_code == 0, result.output
+    assert snapshot(survey) == before
+    page = (run_folder / "report" / "index.html").read_text()
+    assert "img_0000 left out: the raw and corrected images differ in size." in page
+    assert "img_0000.png" not in decoded and decoded  # the other examples were read
+
+
+# --------------------------------------------------------------------------------------------
 # Channels and orientation
 # --------------------------------------------------------------------------------------------
 
@@ -477,6 +614,12 @@ resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
 from typer.testing import CliRunner
 from seacolour.cli import app
 runner = CliRunner()
+try:  # the limit bites: 3 GB cannot be had (else no case below would show anything)
+    import numpy
+    numpy.ones(3 << 30, numpy.uint8)
+    print("canary: allocated 3 GB")
+except MemoryError:
+    print("canary: refused")
 out = []
 for args in json.loads(sys.argv[1]):
     result = runner.invoke(app, args)
@@ -486,9 +629,13 @@ print(json.dumps(out))
 
 
 @pytest.mark.slow
-def test_bombs_stay_under_2gb(small_sim, small_pixel_model, tmp_path):
-    """Declared-size images, a 3 GB tail, model bombs: all within 2 GB of address space
-    (a normal check, fit and correct of this survey pass under the same limit)."""
+def test_bombs_stay_under_2gb(small_sim, small_pixel_model, odd_png, tmp_path):
+    """Declared-size images and range maps, odd sizes under --max-pixels, a 3 GB tail,
+    model bombs (through inspect, correct and report): all within 2 GB of address space,
+    which a 3 GB allocation in the same process is shown to exceed (a normal check, fit,
+    correct and report of this survey pass under the same limit)."""
+    from seacolour.pipeline import run_survey
+
     model = Path(shutil.copy(small_pixel_model, tmp_path / "model.npz"))
     cases: list[tuple[list[str], int, str]] = []
     for name, make in (("tiff", _bomb_tiff), ("png", _bomb_png)):
@@ -497,6 +644,34 @@ def test_bombs_stay_under_2gb(small_sim, small_pixel_model, tmp_path):
         bad = f"{make(root)}: declares"
         cases.append((["check", root], 1, bad))
         cases.append((["fit", root, "--mode", "pixel"], 1, bad))
+        cases.append((["correct", root, "--model", model, "--out", root.parent / "out"], 1,
+                      bad))
+    for stem in ("img_0000", VICTIM):  # a real 9000x9000 image: 972 MB as float32 RGB
+        root = tmp_path / f"odd-{stem}" / "survey"
+        shutil.copytree(small_sim.survey, root)
+        (root / "images" / f"{stem}.png").write_bytes(odd_png)
+        cases.append((["check", root], 1, f"{stem}.png is 9000x9000"))
+        for args in _survey_stages(root, model).values():
+            cases.append((args, 1, f"{stem}.png: image is 9000x9000"))
+        for args in _set_stages(small_sim.survey, root / "images", root.parent).values():
+            cases.append((args, 1, f"{stem}.png: image is 9000x9000 but its camera"))
+    odd_ranges = tmp_path / "odd-ranges" / "survey"
+    shutil.copytree(small_sim.survey, odd_ranges)
+    (odd_ranges / "ranges" / f"{VICTIM}.tif").unlink()
+    sparse_npy(odd_ranges / "ranges" / f"{VICTIM}.npy", *ODD)  # 648 MB declared float64
+    for args in [["check", odd_ranges], *_survey_stages(odd_ranges, model).values()]:
+        cases.append((args, 1, f"{VICTIM}.npy: range map is 9000x9000"))
+    obj = tmp_path / "obj" / "survey"  # an OBJ mesh with a 3 GB NUL tail (trimesh reads it all)
+    shutil.copytree(small_sim.survey, obj)
+    mesh_as_obj(obj)
+    _with_tail(obj / "mesh.obj", (obj / "mesh.obj").stat().st_size + (3 << 30))
+    cases.append((["check", obj], 1, "mesh.obj: not a text OBJ file"))
+    run = tmp_path / "run"
+    run_survey(small_sim.survey, run, mode="pixel", report=False)
+    reported = tmp_path / "odd-run"
+    shutil.copytree(run, reported)
+    (reported / "images" / "img_0000.png").write_bytes(odd_png)
+    cases.append((["report", reported, "--survey", small_sim.survey], 0, ""))
     tail = tmp_path / "tail" / "survey"
     shutil.copytree(small_sim.survey, tail)
     _with_tail(tail / "images" / f"{VICTIM}.png", 3 << 30)
@@ -508,10 +683,15 @@ def test_bombs_stay_under_2gb(small_sim, small_pixel_model, tmp_path):
         bad, expected = bomb(Path(shutil.copy(model, folder / "model.npz")))
         cases.append((["inspect", bad], 1, expected))
         cases.append((["correct", tail, "--model", bad, "--out", folder / "out"], 1, expected))
+        bombed = folder / "run"
+        shutil.copytree(run, bombed)
+        shutil.copy(bad, bombed / "model.npz")
+        cases.append((["report", bombed], 1, expected))
     args = [["-q", *map(str, a)] for a, _, _ in cases]
     proc = subprocess.run([sys.executable, "-c", _UNDER_LIMIT, json.dumps(args)],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.splitlines()[0] == "canary: refused", proc.stdout[:200]
     results = json.loads(proc.stdout.splitlines()[-1])
     for (command, code, text), (exit_code, output, exc) in zip(cases, results, strict=True):
         assert "Traceback" not in output and "MemoryError" not in output, (command, output)

@@ -2,10 +2,11 @@
 
 Early refusals go through the CLI in process: exit code 1, one line naming the input, the
 run folder not created and every input left as it was. Resumption: a ``run`` killed with
-SIGKILL at three points (one after the other, on one folder) and rerun ends with the same
-files, byte for byte, as an uninterrupted run; only ``report/index.html`` differs, in the
-date it shows. The fingerprint of ``correct`` covers the model's serialised bytes, so two
-in-memory multiview models differing in one parameter never resume each other's outputs.
+SIGKILL at four points (one after the other, on one folder; one point drawn at random) and
+rerun ends with the same files, byte for byte, as an uninterrupted run; only
+``report/index.html`` differs, in the date it shows. The fingerprint of ``correct`` covers
+the model's serialised bytes, so two in-memory multiview models differing in one parameter
+never resume each other's outputs.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import random
 import re
 import shutil
 import subprocess
@@ -77,7 +79,8 @@ def test_truth_folder_missing_an_albedo(survey, truth, tmp_path):
 
 def test_sfm_model_that_does_not_load(survey, tmp_path):
     (survey / "sfm" / "images.txt").write_text("1 garbage\n")
-    refused_run(tmp_path, [survey], "sfm")
+    refused_run(tmp_path, [survey], f"{survey / 'sfm' / 'images.txt'}: line 1: expected "
+                "IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got 2 fields")
 
 
 def test_mesh_with_a_face_past_the_last_vertex(survey, tmp_path):
@@ -86,7 +89,8 @@ def test_mesh_with_a_face_past_the_last_vertex(survey, tmp_path):
     vertices, faces = read_mesh(survey / "mesh.ply")
     faces[0, 0] = len(vertices) + 5
     write_ply(survey / "mesh.ply", vertices, faces)
-    refused_run(tmp_path, [survey], "mesh.ply")
+    refused_run(tmp_path, [survey], f"{survey / 'mesh.ply'}: mesh face 0 indexes vertex "
+                f"{len(vertices) + 5} but the mesh has {len(vertices)} vertices")
 
 
 def test_image_name_not_utf8(survey, tmp_path):
@@ -116,7 +120,8 @@ def test_one_image_survey_without_sfm(survey, tmp_path):
 
 
 def test_rig_file_missing(survey, tmp_path):
-    refused_run(tmp_path, [survey, "--rig", tmp_path / "rig.json"], "rig.json")
+    refused_run(tmp_path, [survey, "--rig", tmp_path / "rig.json"],
+                f"{tmp_path / 'rig.json'}: no such rig file")
 
 
 def test_image_of_another_size(survey, tmp_path):
@@ -174,24 +179,40 @@ def test_folder_of_something_else_refused(survey, tmp_path):
 
 
 def test_interrupted_run_continues(survey, tmp_path, monkeypatch):
-    """Ctrl-C during the metrics: the rerun keeps the model and the corrected images."""
-    import seacolour.stages.run  # the run stage's metrics step calls evaluate_survey
+    """Ctrl-C during the corrected images' metrics: the rerun keeps the raw images'
+    metrics, the model and the corrected images."""
+    import seacolour.stages.run  # the run stage's metrics steps call evaluate_survey
 
     out = tmp_path / "run"
     whole = _run(survey, tmp_path / "whole")
     assert whole.exit_code == 0, whole.output
+    evaluate = seacolour.stages.run.evaluate_survey
+    raw_sets = []
 
-    def interrupted(*args, **kwargs):
+    def interrupted(root, images, *args, **kwargs):
+        if Path(images) == survey / "images":  # the raw images: evaluated first, before the fit
+            raw_sets.append(images)
+            return evaluate(root, images, *args, **kwargs)
         raise KeyboardInterrupt
 
     with monkeypatch.context() as patch:
         patch.setattr(seacolour.stages.run, "evaluate_survey", interrupted)
         result = _run(survey, out)
     assert result.exit_code == 130, result.output
+    assert len(raw_sets) == 1
     kept = {p: snapshot(out)[p] for p in ("model.npz", "images/img_0003.png")}
     assert not (out / "metrics.json").exists()
-    result = _run(survey, out)
+    evaluated = []
+
+    def spy(root, images, *args, **kwargs):
+        evaluated.append(Path(images))
+        return evaluate(root, images, *args, **kwargs)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(seacolour.stages.run, "evaluate_survey", spy)
+        result = _run(survey, out)
     assert result.exit_code == 0, result.output
+    assert evaluated == [out / "images"]  # the raw images' metrics were kept, not redone
     after = snapshot(out)
     assert {p: after[p] for p in kept} == kept  # not redone
     assert _hashes(out) == _hashes(tmp_path / "whole")
@@ -257,7 +278,7 @@ def test_multiview_models_differing_in_one_parameter_do_not_resume_each_other(su
 
 
 # --------------------------------------------------------------------------------------------
-# Killed with SIGKILL at three points, then rerun: the files of an uninterrupted run
+# Killed with SIGKILL at four points, then rerun: the files of an uninterrupted run
 # --------------------------------------------------------------------------------------------
 
 #: Files that hold a time by design: the report shows the date it was written.
@@ -289,7 +310,7 @@ def _run_killed(survey: Path, cwd: Path, files: int) -> None:
 
 
 @pytest.mark.slow
-def test_run_killed_three_times_then_rerun_matches_an_uninterrupted_run(tmp_path):
+def test_run_killed_four_times_then_rerun_matches_an_uninterrupted_run(tmp_path):
     from seacolour.simulate import simulate_survey
 
     survey = simulate_survey(tmp_path / "survey", n_images=12, size=(96, 72), seed=1).survey
@@ -300,12 +321,15 @@ def test_run_killed_three_times_then_rerun_matches_an_uninterrupted_run(tmp_path
     reference = _hashes(killed / "run")
     assert len(reference) > 40 and DATED <= set(reference)
     shutil.rmtree(killed / "run")
-    # during the fit (the journal and the lock only), among the corrected images, and in
-    # the report: each rerun continues what the killed one left
+    # before the fit (the journal and the lock only: the raw images' metrics, then the
+    # fit), among the corrected images, in the report, and at one point drawn at random
+    # (seeded, so that a failure is reproducible) among the other outputs: each killed run
+    # continues what the one before it left
+    drawn = random.Random(14).randrange(3, len(reference) - 8)
     fitted = None
-    for files in (2, 10, 35):
+    for files in sorted({2, 10, 35, drawn}):
         _run_killed(survey, killed, files)
-        assert _hashes(killed / "run") != reference
+        assert _hashes(killed / "run") != reference, files
         if fitted is None and (killed / "run" / "model.npz").is_file():
             fitted = (killed / "run" / "model.npz").stat().st_mtime_ns
     done = subprocess.run(_command(survey), cwd=killed, capture_output=True)

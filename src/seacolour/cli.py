@@ -31,7 +31,7 @@ from seacolour import __version__, pipeline
 from seacolour.consistency import consistency_survey, later_pairs
 from seacolour.errors import SeacolourError, is_input_error
 from seacolour.evaluate import evaluate_survey
-from seacolour.guard import check_output
+from seacolour.guard import check_output, check_output_folder
 from seacolour.layout import SurveyLayout
 from seacolour.model import load_model, model_summary
 from seacolour.modes import FitModeName
@@ -52,7 +52,8 @@ from seacolour.sfm.mesh import read_mesh
 from seacolour.sfm.reconstruct import run_sfm
 from seacolour.simulate import simulate_survey
 from seacolour.survey import ImageOptions, discover_survey, load_item
-from seacolour.survey.io import write_bytes_atomic
+from seacolour.survey.contract import check_header_sizes, declared_size
+from seacolour.survey.io import check_declared_pixels, image_size, write_bytes_atomic
 from seacolour.texture import texture_model
 
 log = logging.getLogger("seacolour")
@@ -110,7 +111,20 @@ def _error(message: str) -> None:
     typer.secho(f"error: {message}", err=True, fg=typer.colors.RED)
 
 
+def _path_text(name: object) -> str:
+    """A path as the message shows it: the bytes of a name that is not UTF-8 as ``\\xff``
+    (printing a lone surrogate would fail)."""
+    if not isinstance(name, (str, bytes, os.PathLike)):
+        return str(name)
+    return os.fsencode(name).decode("utf-8", "backslashreplace")
+
+
 def _first_line(exc: BaseException) -> str:
+    if (isinstance(exc, OSError) and exc.strerror and exc.filename is not None
+            and type(exc).__module__.split(".")[0] != "seacolour"):
+        # Python's own "[Errno 13] Permission denied: 'x'": the path first, as every line
+        return f"{_path_text(exc.filename)}: {exc.strerror}" + (
+            f" ({_path_text(exc.filename2)})" if exc.filename2 is not None else "")
     lines = str(exc).strip().splitlines()
     return lines[0] if lines else type(exc).__name__
 
@@ -430,9 +444,10 @@ def evaluate(
     """Cross-view inconsistency index (and albedo R² with --truth) of an image set."""
 
     if json_out is not None:
-
-        # never over sfm/images.txt, an image or the mesh (--overwrite or not)
+        # never over sfm/images.txt, an image or the mesh (--overwrite or not); a file where
+        # its folder belongs is named now, not after the whole evaluation
         check_output(json_out, survey, inputs=[images, truth], what="metrics")
+        check_output_folder(json_out.parent)
         _refuse_overwrite(json_out, overwrite)
     with progress_bar("evaluate") as bar:
         metrics = evaluate_survey(survey, images, truth, n_points=points, seed=seed,
@@ -464,6 +479,21 @@ def check(
         log.warning("%s: not a supported image format; ignored", path)
     for path in found.orphan_ranges:
         log.warning("%s: range map without an image; ignored", path)
+    # Sizes from the headers first: an odd image (or range map) declaring up to
+    # --max-pixels pixels is named before anything is decoded, which would cost its size.
+    common = declared_size(found.items)
+    if common is not None:
+        declared = {item.image: image_size(item.image) for item in found.items}
+        sizes = {size for size in declared.values() if size is not None}
+        odd = next((p for p, size in declared.items() if size not in (None, common[::-1])),
+                   None)
+        if odd is not None:
+            check_declared_pixels(odd, *declared[odd], options.max_pixels)  # a bomb's line
+            raise _Exit(f"{found.images_dir}: images differ in size "
+                        f"({', '.join(f'{w}x{h}' for w, h in sorted(sizes))}): {odd.name} is "
+                        f"{declared[odd][0]}x{declared[odd][1]}, most are "
+                        f"{common[1]}x{common[0]}")
+        check_header_sizes(found.items, common, options.max_pixels)  # the range maps
     sizes = set()
     with progress_bar("check") as bar:
         for item in track(found.items, len(found.items), bar):
@@ -1084,7 +1114,8 @@ def inspect(
 # COLMAP's glog lines. The one-line contract leaves no room for them: -v logs them.
 _NATIVE_NOISE = re.compile(
     rb"(libpng (warning|error): |Corrupt JPEG data|Premature end of JPEG file|"
-    rb"Warning: unknown JFIF|\[ WARN:\d+@|\[ERROR:\d+@|[IWEF]\d{4} \d\d:\d\d:\d\d\.\d+ )")
+    rb"Warning: unknown JFIF|\[ WARN:\d+@|\[ERROR:\d+@|"
+    rb"[IWEF](?:\d{4})?\d{4} \d\d:\d\d:\d\d\.\d+ )")  # glog: [IWEF][YYYY]MMDD hh:mm:ss.us
 _NOISE_STARTS = (b"libpng", b"Corrupt", b"Premature", b"Warning: unk", b"[ WARN", b"[ERROR")
 
 
@@ -1094,7 +1125,7 @@ def _maybe_noise(pending: bytes) -> bool:
         return True
     head = pending[:12]
     if head[:1] in (b"I", b"W", b"E", b"F") and head[1:5].isdigit():
-        return True  # glog's "W1217 11:30:00.123456 ..."
+        return True  # glog's "W1217 11:30:00.123456 ..." (newer: "W20261217 ...")
     return any(start.startswith(head) or head.startswith(start) for start in _NOISE_STARTS)
 
 

@@ -63,6 +63,7 @@ from seacolour.survey.io import (
     IMAGE_SUFFIXES,
     ImageOptions,
     SurveyError,
+    image_size,
     read_image,
     read_tiff,
 )
@@ -81,6 +82,7 @@ __all__ = [
     "accumulate_view",
     "albedo_r2",
     "backproject_points",
+    "check_truth_folder",
     "colour_cast",
     "evaluate_survey",
     "inconsistency_index",
@@ -264,6 +266,10 @@ def colour_cast(sums: ChannelSums) -> float:
 # --------------------------------------------------------------------------------------------
 
 def _read_albedo(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    declared = image_size(path)  # another size is refused from the header, undecoded
+    if declared is not None and declared != (shape[1], shape[0]):
+        raise SurveyError(f"{path}: albedo is {declared[0]}x{declared[1]} but its camera is "
+                          f"{shape[1]}x{shape[0]}")
     albedo = read_tiff(path)  # header checked (declared size) before decoding
     if albedo.shape != (*shape, 3) or albedo.dtype.kind != "f":
         raise SurveyError(f"{path}: albedo must be float RGB of shape {(*shape, 3)}, got "
@@ -449,6 +455,25 @@ def _is_flat(image: np.ndarray) -> bool:
     return bool((pixels.var(axis=0) <= NO_SPREAD).all())
 
 
+def check_truth_folder(truth_dir: str | os.PathLike) -> Path:
+    """``truth_dir`` as a Path if it is a ground truth folder of ``seacolour simulate``.
+
+    Raises
+    ------
+    SurveyError
+        ``TRUTH: ground truth folder does not exist``, ``... is a file, not a ground truth
+        folder`` or ``... not a ground truth folder of `seacolour simulate` (no albedo/)``.
+    """
+    truth = Path(truth_dir)
+    if not truth.is_dir():
+        raise SurveyError(f"{truth}: ground truth folder does not exist" if not truth.exists()
+                          else f"{truth}: is a file, not a ground truth folder")
+    if not (truth / "albedo").is_dir():
+        raise SurveyError(f"{truth}: not a ground truth folder of `seacolour simulate` "
+                          "(no albedo/)")
+    return truth
+
+
 def true_geometry(truth_dir: str | os.PathLike | None) -> dict[str, Path]:
     """The true poses (``sfm/``), range maps (``ranges/``) and mesh (``mesh.ply``) a truth
     folder holds (the simulator writes them where the survey's own are imperfect): the
@@ -457,6 +482,7 @@ def true_geometry(truth_dir: str | os.PathLike | None) -> dict[str, Path]:
     ranges cast from other poses would put the points in the wrong pixels."""
     if truth_dir is None:
         return {}
+    check_truth_folder(truth_dir)
     truth = SurveyLayout.of(truth_dir)  # a truth folder is laid out as a survey
     out: dict[str, Path] = {}
     has_model = any((truth.sfm / f"images.{ext}").is_file() for ext in ("txt", "bin"))

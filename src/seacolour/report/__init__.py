@@ -37,7 +37,7 @@ import seacolour
 from seacolour.checks import check_new_files
 from seacolour.consistency import later_pairs
 from seacolour.errors import SeacolourError
-from seacolour.guard import check_output, check_output_folder
+from seacolour.guard import check_output, check_output_folder, output_lock
 from seacolour.journal import read_skipped
 from seacolour.layout import (
     REPORT_DIR,
@@ -56,6 +56,7 @@ from seacolour.survey.io import (
     ImageOptions,
     SurveyError,
     image_encoding,
+    image_size,
     linear_to_srgb,
     read_image,
     write_bytes_atomic,
@@ -569,6 +570,11 @@ def _examples(run_dir: Path, survey_root: Path | None, why: str, mode: str, n: i
                     .round().astype(int)})
     pairs, notes = [], []
     for stem in picks:
+        # sizes from the headers first: an odd corrected file is left out undecoded
+        declared = image_size(raw_files[stem]), image_size(corrected[stem])
+        if None not in declared and declared[0] != declared[1]:
+            notes.append(f"{_e(stem)} left out: the raw and corrected images differ in size.")
+            continue
         try:
             raw, fixed = read_image(raw_files[stem], options), read_image(corrected[stem])
         except SurveyError as exc:
@@ -729,7 +735,8 @@ def write_report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None =
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise SeacolourError(f"{run_dir}: run folder does not exist")
+        raise SeacolourError(f"{run_dir}: is a file, not a run folder" if run_dir.exists()
+                             else f"{run_dir}: run folder does not exist")
     out = check_output_folder(Path(out_dir) if out_dir is not None else run_dir / REPORT_DIR)
     index = out / REPORT_NAME
     # Early, before any work: the files every report writes (the others are checked once
@@ -776,10 +783,13 @@ def write_report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None =
         nav="".join(f'<a href="#{ident}">{_e(title)}</a>' for ident, title, _ in sections),
         sections="\n".join(_section(*s) for s in sections),
         scripts="\n".join(f'<script src="{_src(s)}"></script>' for s in page.scripts))
-    check_new_files([index, *(out / rel for rel in page.assets)], overwrite)
-    for rel, data in page.assets.items():  # the page last: it never points at missing files
-        _write(out / rel, data)
-    return _write(index, text.encode("utf-8"))
+    # One report at a time per folder, its files checked again under the lock: two
+    # reports into one folder would each own some of the assets.
+    with output_lock(out, "report"):
+        check_new_files([index, *(out / rel for rel in page.assets)], overwrite)
+        for rel, data in page.assets.items():  # the page last: never points at missing files
+            _write(out / rel, data)
+        return _write(index, text.encode("utf-8"))
 
 
 def _write(path: Path, data: bytes) -> Path:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import codecs
 import io
 import os
 from pathlib import Path
@@ -118,6 +119,8 @@ def read_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     if not path.is_file():
         raise SurveyError(f"{path}: no such mesh file" if not path.exists()
                           else f"{path}: is a folder, not a mesh file")
+    if path.suffix.lower() == ".obj":
+        _check_text(path)
     try:
         with np.errstate(all="ignore"):  # trimesh's own arithmetic on odd files
             mesh = trimesh.load(path, force="mesh", process=False)
@@ -133,6 +136,31 @@ def read_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
 def _first_line(exc: BaseException) -> str:
     lines = str(exc).strip().splitlines()
     return lines[0] if lines else type(exc).__name__
+
+
+def _check_text(path: Path, block: int = 1 << 20) -> None:
+    """Refuse an OBJ that is no UTF-8 text (or holds NUL bytes), read in blocks: trimesh
+    reads the whole file into memory, and on other bytes fails in its charset detection."""
+    decoder = codecs.getincrementaldecoder("utf-8")()
+    at = 0
+    try:
+        with open(path, "rb") as f:
+            while chunk := f.read(block):
+                nul = chunk.find(b"\0")
+                if nul >= 0:
+                    raise SurveyError(f"{path}: not a text OBJ file (byte {at + nul} is NUL)")
+                try:
+                    decoder.decode(chunk)
+                except UnicodeDecodeError as exc:
+                    raise SurveyError(f"{path}: not a text OBJ file (byte {at + exc.start} is "
+                                      "not UTF-8)") from None
+                at += len(chunk)
+            decoder.decode(b"", final=True)
+    except UnicodeDecodeError:
+        raise SurveyError(f"{path}: not a text OBJ file (it ends inside a UTF-8 character)"
+                          ) from None
+    except OSError as exc:
+        raise SurveyError(f"{path}: cannot read mesh ({exc.strerror or exc})") from None
 
 
 def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,

@@ -16,7 +16,7 @@ import numpy as np
 
 from seacolour.errors import SeacolourError
 from seacolour.geometry import RayCaster
-from seacolour.guard import OutputPathError, check_not_in_use
+from seacolour.guard import OutputPathError, check_not_in_use, check_output_folder
 from seacolour.layout import IMAGES_DIR, MESH_NAME, RANGES_DIR, SFM_DIR, SFM_JSON, SurveyLayout
 from seacolour.progress import track
 from seacolour.sfm.mesh import write_ply
@@ -125,8 +125,7 @@ TRUTH_OUTPUTS = ("albedo", RANGES_DIR, "params.json", "a.tif", SFM_DIR, MESH_NAM
 def _check_folder(path: Path, name: str, overwrite: bool, ours: tuple[str, ...]) -> None:
     """Refuse a file, a non-empty folder unless ``overwrite``, and with ``overwrite`` a
     folder holding any of ``ours`` that is not a simulator output (no :data:`MARKER`)."""
-    if path.exists() and not path.is_dir():
-        raise SeacolourError(f"{name} {str(path)!r} exists and is not a folder")
+    check_output_folder(path)  # a file there, or at a parent: one line, not "[Errno 20]"
     if not path.is_dir() or not any(path.iterdir()):
         return
     if not overwrite:
@@ -271,11 +270,18 @@ def simulate_survey(out: str | os.PathLike, *, preset: str | SimulationParams = 
     truth = truth_dir(out)
     _check_folder(out, "out", overwrite, SURVEY_OUTPUTS)
     _check_folder(truth, "truth folder", overwrite, TRUTH_OUTPUTS)
+    made = [folder for folder in (out, truth) if not folder.exists()]
     _clear_outputs(out, SURVEY_OUTPUTS)
     _clear_outputs(truth, TRUTH_OUTPUTS)
     # Before anything else: an interrupted simulation is still ours to overwrite.
-    for folder in (out, truth):
-        _write_marker(folder, preset, seed, n_images, size)
+    try:
+        for folder in (out, truth):
+            _write_marker(folder, preset, seed, n_images, size)
+    except OSError:
+        for folder in made:  # the disk is full (or read-only): leave no empty folders
+            if folder.is_dir() and not any(folder.iterdir()):
+                folder.rmdir()
+        raise
 
     scene = build_scene(params, n_images, size, seed)
     renderer = Renderer(params, scene.terrain, scene.camera, scene.caster)

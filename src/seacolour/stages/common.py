@@ -22,6 +22,7 @@ from seacolour.survey import (
     UnreadableFileError,
     load_item,
 )
+from seacolour.survey.contract import check_header_sizes, declared_size
 from seacolour.survey.io import read_image
 
 log = logging.getLogger(__name__)
@@ -29,7 +30,16 @@ log = logging.getLogger(__name__)
 
 def _image_size(items: Sequence[SurveyItem], options: ImageOptions | None,
                 strict: bool = True) -> tuple[int, int]:
-    """The survey's image size, from the first image that decodes (``strict``: the first)."""
+    """The survey's image size, from the first image that decodes (``strict``: the first).
+
+    The images' headers are read first: the size most of them declare is the survey's, and
+    an image or range map declaring another is refused before anything is decoded
+    (:func:`seacolour.survey.contract.check_header_sizes`), so an odd file of up to
+    ``--max-pixels`` pixels costs no memory.
+    """
+    declared = declared_size(items)
+    if declared is not None:
+        check_header_sizes(items, declared, (options or ImageOptions()).max_pixels)
     for item in items:
         try:
             return read_image(item.image, options).shape[:2]

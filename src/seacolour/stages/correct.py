@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,13 +30,11 @@ from seacolour.stages.common import (
     _warn_missing_ranges,
     _warn_skipped,
 )
-from seacolour.survey import ImageOptions, Survey, SurveyError, SurveyItem, discover_survey
+from seacolour.survey import ImageOptions, Survey, discover_survey
 from seacolour.survey.io import (
     ENCODINGS,
     IMAGE_FORMATS,
     image_encoding,
-    image_size,
-    range_size,
     write_image,
 )
 
@@ -116,7 +113,6 @@ def correct_survey(survey: str | os.PathLike, model: str | os.PathLike | Correct
     else:
         params = load_model(model, expect_size=size)
         digest = file_digest(model)
-    _preflight(found.items, size)
     job = fingerprint({"stage": "correct", "model": digest, "fmt": fmt, "encoding": encoding,
                        "options": repr(options), "survey": str(found.root.resolve()),
                        "images": [item.image.name for item in found.items]})
@@ -169,19 +165,6 @@ class CorrectResult:
 
     written: list[Path]
     skipped: list[str] = field(default_factory=list)
-
-
-def _preflight(items: Sequence[SurveyItem], size: tuple[int, int]) -> None:
-    """Refuse, before any output, images and range maps whose headers give another size."""
-    for item in items:
-        found = image_size(item.image)
-        if found is not None and found != (size[1], size[0]):
-            raise SurveyError(f"{item.image}: image is {found[0]}x{found[1]} but the survey's "
-                              f"images are {size[1]}x{size[0]}")
-        found = None if item.range is None else range_size(item.range)
-        if found is not None and found != (size[1], size[0]):
-            raise SurveyError(f"{item.range}: range map is {found[0]}x{found[1]} but image "
-                              f"{item.image.name} is {size[1]}x{size[0]}")
 
 
 def _correct_job(job: tuple, params: CorrectionParams, size: tuple[int, int], fmt: str,

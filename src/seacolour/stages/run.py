@@ -2,8 +2,9 @@
 
 :func:`run_survey` checks every input first (:func:`_check_run`), then runs its steps, each
 returning the paths it wrote into the run folder (:class:`seacolour.layout.RunLayout`) and
-kept by a rerun of the same job (the run's journal): :func:`_fit_step` (the model),
-:func:`_correct_step` (the corrected images of each mode), :func:`_metrics_step`
+kept by a rerun of the same job (the run's journal): :func:`_raw_metrics_step` (the raw
+images' metrics, first: a set they refuse is refused before the fit writes), :func:`_fit_step`
+(the model), :func:`_correct_step` (the corrected images of each mode), :func:`_metrics_step`
 (``metrics.json``) and :func:`_report` (plots, consistency maps, textured model, HTML page).
 """
 
@@ -20,7 +21,7 @@ from pathlib import Path
 from seacolour.consistency import consistency_survey
 from seacolour.correct import CorrectionParams
 from seacolour.errors import SeacolourError
-from seacolour.evaluate import evaluate_survey, true_geometry
+from seacolour.evaluate import check_truth_folder, evaluate_survey, true_geometry
 from seacolour.guard import check_output, check_output_folder, output_lock, survey_inputs
 from seacolour.journal import fingerprint, remove_temporaries
 from seacolour.layout import LOCK_NAME, RANGES_JSON, RUN_JOURNAL, RunLayout
@@ -34,7 +35,7 @@ from seacolour.scheduler import Scheduler
 from seacolour.sfm.mesh import read_mesh
 from seacolour.sfm.model import read_model
 from seacolour.stages.common import _image_size
-from seacolour.stages.correct import _check_format, _output_dir, _preflight, correct_survey
+from seacolour.stages.correct import _check_format, _output_dir, correct_survey
 from seacolour.stages.fit import _check_fit_args, _fit, _rig, _surface_observer
 from seacolour.survey import ImageOptions, Survey, SurveyError, discover_survey
 from seacolour.survey.io import TEMP_PREFIX, write_bytes_atomic
@@ -148,12 +149,7 @@ def _check_run(survey, out, *, mode: str, compare: bool, fmt: str, output_encodi
     if truth is not None:
         truth = Path(truth)
         _check_utf8(Path(os.path.abspath(truth)), "ground truth folder")
-        if not truth.is_dir():
-            raise SurveyError(f"{truth}: ground truth folder does not exist" if not
-                              truth.exists() else f"{truth}: ground truth is not a folder")
-        if not (truth / "albedo").is_dir():
-            raise SurveyError(f"{truth}: not a ground truth folder of `seacolour simulate` "
-                              "(no albedo/)")
+        check_truth_folder(truth)
     inputs = [truth, None if rig is None or not isinstance(rig, (str, os.PathLike)) else rig]
     check_output(out, found, inputs=inputs, what="a run")
     layout = RunLayout(out)
@@ -161,8 +157,7 @@ def _check_run(survey, out, *, mode: str, compare: bool, fmt: str, output_encodi
     for folder in folders:
         _output_dir(found, folder)
     rig = _rig(rig)
-    size = _image_size(found.items, options, strict)
-    _preflight(found.items, size)
+    _image_size(found.items, options, strict)  # every header's size, then one image decoded
     # the modes fitted from the SfM model and the mesh (auto may fit them)
     geometric = mode == "auto" or MODES[mode].needs_geometry
     if mode != "auto" and geometric and (found.sfm is None or found.mesh is None):
@@ -390,6 +385,10 @@ def _run_stages(plan: _RunPlan, journal: _RunJournal, execution: ExecOptions, *,
     def bar(stage: str) -> Progress | None:
         return progress(stage) if progress is not None else None
 
+    # The raw images first: they need no model, and a set the metrics refuse (constant
+    # images, no point seen by enough of them) is refused before the fit writes anything.
+    scored = evaluate and plan.found.sfm is not None
+    raw = _raw_metrics_step(plan, journal, execution, truth=truth, bar=bar) if scored else None
     model_path, fit_kept = _fit_step(plan, journal, execution, mode=mode, compare=compare,
                                      bar=bar)
     # The correction is that of the model file (as `correct --model` makes it), also when
@@ -410,7 +409,7 @@ def _run_stages(plan: _RunPlan, journal: _RunJournal, execution: ExecOptions, *,
         log.warning("%s has no sfm/ model: skipping the consistency metrics", plan.found.root)
         return result
     result.metrics_file, result.metrics = _metrics_step(plan, journal, execution, folders,
-                                                        truth=truth, bar=bar)
+                                                        raw, truth=truth, bar=bar)
     if report:
         _report(result, plan.found, folders, chosen, execution.image,
                 Scheduler.of(execution.scheduler, execution.workers), execution.strict,
@@ -465,24 +464,39 @@ def _correct_step(plan: _RunPlan, params: CorrectionParams, execution: ExecOptio
     return folders, skipped
 
 
-def _metrics_step(plan: _RunPlan, journal: _RunJournal, execution: ExecOptions,
-                  folders: dict[str, Path], *, truth,
-                  bar: Callable[[str], Progress | None]) -> tuple[Path, dict]:
-    """``OUT/metrics.json`` (the metrics of the raw images and of every corrected set), and
-    the metrics."""
+def _evaluate_set(plan: _RunPlan, execution: ExecOptions, name: str, folder: Path, *, truth,
+                  bar: Callable[[str], Progress | None]) -> dict:
+    """The metrics of one image set of the run (``raw``: the survey's own images)."""
     found, options = plan.found, execution.image
+    return evaluate_survey(
+        found.root, folder, truth, seed=plan.fitting.seed, min_views=RUN_MIN_VIEWS,
+        options=options if name == "raw" else None, progress=bar(f"evaluate {name}"),
+        reference=None if name == "raw" else found.images_dir, reference_options=options)
+
+
+def _raw_metrics_step(plan: _RunPlan, journal: _RunJournal, execution: ExecOptions, *, truth,
+                      bar: Callable[[str], Progress | None]) -> dict:
+    """The metrics of the survey's raw images, kept in the journal until ``metrics.json``
+    is written with them."""
+    if journal.kept("raw metrics"):
+        return journal.value("raw metrics")
+    metrics = _evaluate_set(plan, execution, "raw", plan.found.images_dir, truth=truth,
+                            bar=bar)
+    journal.done("raw metrics", [], metrics)
+    return metrics
+
+
+def _metrics_step(plan: _RunPlan, journal: _RunJournal, execution: ExecOptions,
+                  folders: dict[str, Path], raw: dict, *, truth,
+                  bar: Callable[[str], Progress | None]) -> tuple[Path, dict]:
+    """``OUT/metrics.json`` (the metrics of the raw images, ``raw``, and of every corrected
+    set), and the metrics."""
     metrics_path = RunLayout(plan.out).metrics
     if journal.kept("metrics"):
         return metrics_path, json.loads(metrics_path.read_text())
-    metrics = {}
-    sets = {"raw": found.images_dir, **folders}
-    for name, folder in sets.items():
-        metrics[name] = evaluate_survey(
-            found.root, folder, truth, seed=plan.fitting.seed, min_views=RUN_MIN_VIEWS,
-            options=options if name == "raw" else None,
-            progress=bar(f"evaluate {name}"),
-            reference=None if name == "raw" else found.images_dir,
-            reference_options=options)
+    metrics = {"raw": raw}
+    for name, folder in folders.items():
+        metrics[name] = _evaluate_set(plan, execution, name, folder, truth=truth, bar=bar)
     write_bytes_atomic(metrics_path, (_json(metrics) + "\n").encode())
     journal.done("metrics", [metrics_path])
     return metrics_path, metrics

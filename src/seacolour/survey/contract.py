@@ -14,6 +14,7 @@ An image without a range map is allowed but flagged: it can only get grey-world 
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,9 +23,13 @@ import numpy as np
 from seacolour.layout import SurveyLayout
 from seacolour.survey.io import (
     IMAGE_SUFFIXES,
+    MAX_PIXELS,
     RANGE_SUFFIXES,
     ImageOptions,
     SurveyError,
+    check_declared_pixels,
+    image_size,
+    range_size,
     read_image,
     read_range,
 )
@@ -149,7 +154,8 @@ def discover_survey(root: str | os.PathLike) -> Survey:
     Raises
     ------
     SurveyError
-        If the folder or its ``images/`` is missing or empty, or two files share a stem.
+        If the folder or its ``images/`` is missing or empty, ``images/``, ``ranges/`` or
+        ``sfm/`` is a file or a broken link, or two files share a stem.
     """
     root = Path(root)
     if root.exists() and not root.is_dir():
@@ -157,6 +163,13 @@ def discover_survey(root: str | os.PathLike) -> Survey:
     if not root.is_dir():
         raise SurveyError(f"{root}: survey folder does not exist")
     layout = SurveyLayout(root)
+    for folder in (layout.images, layout.ranges, layout.sfm):
+        # a file, or a broken or looping link, where a folder of the contract belongs: named,
+        # not taken for a survey without it
+        if folder.is_symlink() and not folder.exists():
+            raise SurveyError(f"{folder}: a broken or looping link, not a folder")
+        if folder.exists() and not folder.is_dir():
+            raise SurveyError(f"{folder}: exists and is not a folder")
     images_dir = layout.images
     if not images_dir.is_dir():
         raise SurveyError(f"{root}: no images/ folder (see the survey folder contract)")
@@ -190,9 +203,61 @@ def load_item(item: SurveyItem, options: ImageOptions | None = None
     image = read_image(item.image, options)
     if item.range is None:
         return image, None
+    # The range map's header first: one of another size is refused before it is read (a
+    # small file may declare a map of up to --max-pixels).
+    declared = range_size(item.range)
+    if declared is not None and declared != (image.shape[1], image.shape[0]):
+        raise SurveyError(
+            f"{item.range}: range map is {declared[0]}x{declared[1]} but image "
+            f"{item.image.name} is {image.shape[1]}x{image.shape[0]}")
     ranges = read_range(item.range, (options or ImageOptions()).max_pixels)
     if ranges.shape != image.shape[:2]:
         raise SurveyError(
             f"{item.range}: range map is {ranges.shape[1]}x{ranges.shape[0]} but image "
             f"{item.image.name} is {image.shape[1]}x{image.shape[0]}")
     return image, ranges
+
+
+def declared_size(items: Sequence[SurveyItem]) -> tuple[int, int] | None:
+    """``(height, width)`` that most of the images' headers declare, read without decoding.
+
+    Ties go to the size of the earliest image; None when no header can be read cheaply (the
+    readers then report the files). The survey's size is taken from here, not from the
+    first image decoded: an odd image that declares up to ``--max-pixels`` pixels would
+    otherwise be decoded (and become the size every other image is refused against).
+    """
+    counts: dict[tuple[int, int], int] = {}
+    for item in items:
+        size = image_size(item.image)
+        if size is not None:
+            counts[size[1], size[0]] = counts.get((size[1], size[0]), 0) + 1
+    if not counts:
+        return None
+    return max(counts, key=counts.__getitem__)  # the first of the largest counts
+
+
+def check_header_sizes(items: Sequence[SurveyItem], size: tuple[int, int],
+                       max_pixels: float = MAX_PIXELS) -> None:
+    """Refuse, before anything is decoded, an image or range map whose header declares
+    another size than the survey's ``(height, width)``.
+
+    Raises
+    ------
+    SurveyError
+        ``PATH: declares WxH pixels (N), more than --max-pixels M`` for an odd file that
+        also declares more than ``max_pixels``; else ``IMAGE: image is WxH but the survey's
+        images are WxH`` or ``RANGE: range map is WxH but image NAME is WxH``. A header
+        that cannot be read is left to the readers.
+    """
+    height, width = size
+    for item in items:
+        found = image_size(item.image)
+        if found is not None and found != (width, height):
+            check_declared_pixels(item.image, *found, max_pixels)
+            raise SurveyError(f"{item.image}: image is {found[0]}x{found[1]} but the survey's "
+                              f"images are {width}x{height}")
+        found = None if item.range is None else range_size(item.range)
+        if found is not None and found != (width, height):
+            check_declared_pixels(item.range, *found, max_pixels)
+            raise SurveyError(f"{item.range}: range map is {found[0]}x{found[1]} but image "
+                              f"{item.image.name} is {width}x{height}")

@@ -25,6 +25,9 @@ from seacolour.survey.io import (
     ImageOptions,
     SurveyError,
     UnreadableFileError,
+    check_declared_pixels,
+    image_size,
+    range_size,
     read_image,
     read_range,
 )
@@ -118,7 +121,9 @@ class SurveyImages:
         views = read_model(survey.sfm if sfm is None else Path(sfm))
         images_dir = Path(images_dir)
         if not images_dir.is_dir():
-            raise SurveyError(f"{images_dir}: images folder does not exist")
+            raise SurveyError(f"{images_dir}: is a file, not an images folder"
+                              if images_dir.exists() else
+                              f"{images_dir}: images folder does not exist")
         images = files_by_stem(images_dir, IMAGE_SUFFIXES)[0]
         if not images:
             raise SurveyError(f"{images_dir}: no images ({', '.join(IMAGE_SUFFIXES)})")
@@ -144,7 +149,9 @@ class SurveyImages:
         if path is None:
             return None
         shape = (view.camera.height, view.camera.width)
-        ranges = read_range(path)
+        limit = (self.options or ImageOptions()).max_pixels
+        _check_declared(path, range_size(path), shape, "range map", limit)
+        ranges = read_range(path, limit)
         if ranges.shape != shape:
             raise SurveyError(f"{path}: range map is {ranges.shape[1]}x{ranges.shape[0]} but "
                               f"its camera is {shape[1]}x{shape[0]}")
@@ -154,6 +161,8 @@ class SurveyImages:
         """The view's image (linear RGB in [0, 1]), checked against its camera."""
         shape = (view.camera.height, view.camera.width)
         path = self.images[view.stem]
+        _check_declared(path, image_size(path), shape, "image",
+                        (self.options or ImageOptions()).max_pixels)
         image = read_image(path, self.options)
         if image.shape[:2] != shape:
             raise SurveyError(f"{path}: image is {image.shape[1]}x{image.shape[0]} but its "
@@ -170,3 +179,13 @@ class SurveyImages:
                 raise
             log.warning("texture: skipped an unreadable file: %s", exc)
             return None
+
+
+def _check_declared(path: Path, declared: tuple[int, int] | None, shape: tuple[int, int],
+                    what: str, max_pixels: float) -> None:
+    """Refuse a file whose header declares another size than its camera's ``(h, w)`` (or,
+    first, more than ``max_pixels``), before it is decoded (what the reader checks after)."""
+    if declared is not None and declared != (shape[1], shape[0]):
+        check_declared_pixels(path, *declared, max_pixels)
+        raise SurveyError(f"{path}: {what} is {declared[0]}x{declared[1]} but its camera is "
+                          f"{shape[1]}x{shape[0]}")

@@ -133,9 +133,15 @@ def pixel_count(value: float) -> str:
     return f"{mantissa}e{int(exponent)}" if exponent else mantissa
 
 
-def _check_pixels(path: Path, width: int, height: int, max_pixels: float,
-                  depth: int = 1) -> None:
-    """Refuse a file whose header declares more than ``max_pixels`` pixels."""
+def check_declared_pixels(path: str | os.PathLike, width: int, height: int,
+                          max_pixels: float = MAX_PIXELS, depth: int = 1) -> None:
+    """Refuse a file whose header declares more than ``max_pixels`` pixels.
+
+    Raises
+    ------
+    SurveyError
+        ``PATH: declares WxH pixels (N), more than --max-pixels M``.
+    """
     pixels = width * height * depth
     if pixels > max_pixels:
         size = f"{width}x{height}" + (f"x{depth}" if depth > 1 else "")
@@ -174,7 +180,7 @@ def _decode(path: Path, max_pixels: float = MAX_PIXELS) -> np.ndarray:
         layout_of = png_layout if kind == "PNG" else jpeg_layout
         try:
             declared = layout_of(f, size, to_end=False)
-            _check_pixels(path, declared.width, declared.height, max_pixels)
+            check_declared_pixels(path, declared.width, declared.height, max_pixels)
             layout = layout_of(f, size)
         except (HeaderError, OSError):
             raise UnreadableFileError(f"{path}: corrupt or truncated {kind}") from None
@@ -228,7 +234,7 @@ def _decode_tiff(path: Path, max_pixels: float = MAX_PIXELS) -> np.ndarray:
         with tifffile.TiffFile(path) as tif:
             page = tif.pages[0]
             width, height = int(page.imagewidth), int(page.imagelength)
-            _check_pixels(path, width, height, max_pixels, int(page.imagedepth or 1))
+            check_declared_pixels(path, width, height, max_pixels, int(page.imagedepth or 1))
             samples = int(page.samplesperpixel)
             if samples > 4:
                 raise SurveyError(f"{path}: unsupported channel count ({samples} samples "
@@ -514,7 +520,7 @@ def _read_npy(path: Path, max_pixels: float) -> np.ndarray:
         with open(path, "rb") as f:
             shape, dtype = npy_layout(f)
             if len(shape) >= 2:
-                _check_pixels(path, shape[1], shape[0], max_pixels)
+                check_declared_pixels(path, shape[1], shape[0], max_pixels)
             if not (len(shape) == 2 or len(shape) == 3 and shape[2] == 1):
                 raise SurveyError(f"{path}: range map must have one channel, got array shape "
                                   f"{'x'.join(map(str, shape))}")
@@ -556,7 +562,7 @@ def _read_exr(path: Path, max_pixels: float = MAX_PIXELS) -> np.ndarray:
     import OpenEXR
 
     width, height, names = _exr_header(path)
-    _check_pixels(path, width, height, max_pixels)
+    check_declared_pixels(path, width, height, max_pixels)
     if len(names) > _EXR_MAX_CHANNELS:
         raise SurveyError(f"{path}: EXR has {len(names)} channels; expected one, or one "
                           "named Z, R or Y")
@@ -587,6 +593,9 @@ def _atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
     partial ``path``; an ``OSError`` is raised again as :class:`WriteError` naming ``path``
     ("No space left on device" alone does not say where).
     """
+    # the folders made here (missing parents), deepest first: removed again if the write
+    # fails, so that a failed write leaves nothing
+    created = [p for p in (path.parent, *path.parent.parents) if not p.exists()]
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except (FileExistsError, NotADirectoryError):
@@ -604,6 +613,7 @@ def _atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
         fd, tmp_name = tempfile.mkstemp(prefix=f"{TEMP_PREFIX}{path.stem}.",
                                         suffix=path.suffix, dir=path.parent)
     except OSError as exc:
+        _remove_empty(created)
         raise WriteError(exc.errno, f"{path}: cannot write ({exc.strerror or exc})") from None
     os.close(fd)
     tmp = Path(tmp_name)
@@ -613,13 +623,24 @@ def _atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
         os.replace(tmp, path)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
+        _remove_empty(created)
         if isinstance(exc, WriteError):
             raise
         raise WriteError(exc.errno, f"{path}: cannot write ({exc.strerror or exc})") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
+        _remove_empty(created)
         raise
     return path
+
+
+def _remove_empty(folders: list[Path]) -> None:
+    """Remove the folders (deepest first) that are still empty."""
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:
+            break
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
