@@ -6,7 +6,9 @@ For each preset (``default``, ``eq7``, ``biased``, and ``field`` when that prese
 
 * ``raw``: the survey's images as they are;
 * ``pixel``: per-pixel grey world (Eq. 15-17);
-* ``attenuation``: the paper's mode as ``fit_survey(mode="attenuation")`` fits it;
+* ``attenuation``: the paper's mode as ``fit_survey(mode="attenuation")`` fits it (b and c
+  measured on the SfM tracks where they pin them);
+* ``grey-world b``: the same with b and c left to per-range grey world (Eq. 21), as before;
 * ``oracle`` (``eq7`` only, whose images follow Eq. 7 exactly): the images corrected with
   the true ``a(u, v, λ)``, ``b(λ)``, ``c(λ)`` of the truth folder (``a.tif``,
   ``params.json``), ``R = (I - c) / (a exp(-b d))``.
@@ -38,6 +40,7 @@ from seacolour.evaluate import evaluate_survey  # noqa: E402
 from seacolour.model import load_model  # noqa: E402
 from seacolour.pipeline import correct_survey, fit_survey  # noqa: E402
 from seacolour.simulate import PRESETS  # noqa: E402
+from seacolour.stages import fit as fit_stage  # noqa: E402
 from seacolour.survey import discover_survey, load_item, write_image  # noqa: E402
 
 #: Mean mesh index of the attenuation mode before issue #13 (b, c and a* per cell, hard
@@ -76,7 +79,16 @@ def one_preset(preset: str, n_images: int, size: tuple[int, int], tmp: Path) -> 
     rows = {"raw": scores(evaluate_survey(survey, survey / "images"))}
     model = fit_survey(survey, mode="attenuation", out=tmp / "attenuation.npz", sample=None)
     params = load_model(model)
-    for mode, source in (("pixel", params.with_mode("pixel")), ("attenuation", params)):
+    # the same fit with b and c left to per-range grey world (nothing pinned by the tracks)
+    kept = fit_stage.TRACK_B_ERROR
+    fit_stage.TRACK_B_ERROR = 0.0
+    try:
+        grey = load_model(fit_survey(survey, mode="attenuation", out=tmp / "grey.npz",
+                                     sample=None))
+    finally:
+        fit_stage.TRACK_B_ERROR = kept
+    for mode, source in (("pixel", params.with_mode("pixel")), ("attenuation", params),
+                         ("grey-world b", grey)):
         correct_survey(survey, source, tmp / mode)
         rows[mode] = scores(evaluate_survey(survey, tmp / mode))
     info = json.loads((truth / "params.json").read_text())
@@ -86,6 +98,8 @@ def one_preset(preset: str, n_images: int, size: tuple[int, int], tmp: Path) -> 
     return {"rows": rows, "seconds": time.perf_counter() - start,
             "b": np.median(fit.b.reshape(-1, 3), axis=0).tolist(),
             "c": np.median(fit.c.reshape(-1, 3), axis=0).tolist(),
+            "grey_b": np.median(grey.fit.b.reshape(-1, 3), axis=0).tolist(),
+            "tracks": fit.options.get("b_tracks"),
             "true_b": info.get("eq7", {}).get("b", info["params"]["attenuation"]),
             "true_c": info.get("eq7", {}).get("c"),
             "diagnostics": fit.diagnostics}
@@ -100,6 +114,14 @@ def report(preset: str, result: dict) -> None:
               f"{idx['mean']:.4f}   tracks {row['tracks']:.4f} / {row['held']:.4f}")
     print("  attenuation b (median over cells) " + " / ".join(f"{v:.4f}" for v in result["b"])
           + "   true " + " / ".join(f"{v:.4f}" for v in result["true_b"]))
+    print("  grey-world b (median over cells) "
+          + " / ".join(f"{v:.4f}" for v in result["grey_b"]))
+    if result["tracks"]:
+        tracks = result["tracks"]
+        print("  b on the SfM tracks " + " / ".join(
+            "n/a" if b is None else f"{b:.4f} +/- {e:.4f}"
+            for b, e in zip(tracks["b"], tracks["error"], strict=True))
+              + f" (kept at +/- {tracks['tolerance']:.4f} or less)")
     if result["true_c"] is not None:
         print("  attenuation c (median over cells) "
               + " / ".join(f"{v:.4f}" for v in result["c"]) + "   true "
@@ -112,9 +134,11 @@ def verdict(results: dict) -> None:
     if "eq7" in results:
         rows = results["eq7"]["rows"]
         ratio = rows["attenuation"]["index"]["mean"] / rows["oracle"]["index"]["mean"]
+        grey = rows["grey-world b"]["index"]["mean"] / rows["oracle"]["index"]["mean"]
         print(f"  eq7: attenuation / oracle {ratio:.2f} (target <= 3): "
               f"{'ok' if ratio <= 3 else 'MISSED'} (attenuation "
-              f"{rows['attenuation']['index']['mean']:.4f}, before #13 {BEFORE['eq7']:.4f})")
+              f"{rows['attenuation']['index']['mean']:.4f}, grey-world b {grey:.2f}x, "
+              f"before #13 {BEFORE['eq7']:.4f})")
         b, true = results["eq7"]["b"], results["eq7"]["true_b"]
         err = max(abs(f / t - 1) for f, t in zip(b, true, strict=True))
         print(f"  eq7: b largest relative error {err:.3f} (target <= 0.10): "
@@ -129,7 +153,8 @@ def verdict(results: dict) -> None:
             rows = results[name]["rows"]
             now = rows["attenuation"]["index"]["mean"]
             print(f"  {name}: attenuation {now:.4f} (before #13: {BEFORE[name]:.4f}; target "
-                  f"no worse): {'ok' if now <= BEFORE[name] else 'MISSED'}; pixel "
+                  f"no worse): {'ok' if now <= BEFORE[name] else 'MISSED'}; grey-world b "
+                  f"{rows['grey-world b']['index']['mean']:.4f}; pixel "
                   f"{rows['pixel']['index']['mean']:.4f}")
 
 

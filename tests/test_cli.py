@@ -83,7 +83,8 @@ def test_simulate_fit_inspect_correct_in_process(tmp_path):
     shown = runner.invoke(app, ["inspect", str(model)])
     assert shown.exit_code == 0, shown.output
     for text in ("mode: attenuation", "image size: 80x60", "grid stride: 8", "range bins: 32",
-                 "fits per cell and channel", "a_star", "sigma_r", "metres"):
+                 "fits per cell and channel", "a_star", "sigma_r", "metres",
+                 "attenuation b on", "SfM track observations"):
         assert text in shown.output
 
     out = tmp_path / "corrected"

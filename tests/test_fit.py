@@ -681,3 +681,37 @@ def test_shared_fit_on_a_fine_grid_searches_blocks_of_cells(monkeypatch):
         assert np.abs(fit.b[0, 0] / b_true - 1).max() < 0.05
     assert_allclose(blocks.b, cells.b, rtol=0.05)
     assert np.median(np.abs(blocks.a_star / cells.a_star - 1)) < 0.01
+
+
+def test_known_b_and_c_are_kept_and_only_a_star_is_fitted():
+    """b and c measured elsewhere (SfM tracks) are taken as given, per channel; a NaN
+    channel is fitted as before; a* then follows the truth with the true b and c."""
+    rng = np.random.default_rng(33)
+    h, w = 12, 16
+    a_true = vignetted_gain(h, w)
+    b_true, c_true = np.array([0.9, 0.5, 0.3]), np.array([0.01, 0.02, 0.03])
+    stats = eq7_survey(rng, 40, a_true, b_true, c_true, 0.15)
+    free = fit_attenuation(stats)
+    known = fit_attenuation(stats, b_known=[b_true[0], np.nan, b_true[2]],
+                            c_known=[c_true[0], np.nan, c_true[2]])
+    assert known.fitted.all()
+    assert_allclose(known.b[..., 0], b_true[0], rtol=1e-6)
+    assert_allclose(known.c[..., 2], c_true[2], rtol=1e-6)
+    assert_allclose(known.b[..., 1], free.b[..., 1])  # NaN: fitted as without
+    assert np.median(np.abs(known.a_star[..., 0] / a_true[..., 0] - 1)) < 0.03
+    assert known.options["b_known"] == [b_true[0], None, b_true[2]]
+    # a wrong b, given, is used as given: the fit is then worse than its own
+    wrong = fit_attenuation(stats, b_known=[0.3, np.nan, np.nan])
+    assert_allclose(wrong.b[..., 0], 0.3, rtol=1e-6)
+    assert np.median(np.abs(wrong.a_star[..., 0] / a_true[..., 0] - 1)) > 0.1
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"b_known": [0.1, 0.2]}, "b_known must be 3 numbers"),
+    ({"c_known": [0.1, np.inf, 0.0]}, "c_known must be 3 numbers"),
+    ({"b_known": "abc"}, "b_known must be 3 numbers"),
+    ({"b_known": [0.1, 0.2, 0.3], "share": "cell"}, "b_known needs share='image'"),
+])
+def test_known_parameters_are_checked(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        fit_attenuation(_survey_stats(), **kwargs)

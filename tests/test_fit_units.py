@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 
 from seacolour.model import load_model
 from seacolour.pipeline import correct_survey, fit_survey
+from seacolour.stages import fit as fit_stage
 from seacolour.survey import discover_survey, read_image, read_range, write_range
 
 
@@ -47,3 +49,27 @@ def test_ranges_in_model_units_give_the_same_images(sim_survey_eq7, tmp_path, k)
     assert len(outputs["metres"]) == len(discover_survey(source).items)
     # 16-bit outputs: equal to a few steps of 1/65535.
     assert np.abs(outputs["units"] - outputs["metres"]).max() < 2e-4
+
+
+def test_attenuation_is_measured_on_the_tracks_where_they_pin_it(sim_survey_eq7, tmp_path,
+                                                                 monkeypatch):
+    """On the Eq. 7 survey, boulder tops seen from closer make per-range grey world read b
+    low; the SfM tracks, where each point's albedo cancels, bring b nearer the truth, and
+    the model records what they measured."""
+    truth = np.array(json.loads((sim_survey_eq7.truth / "params.json").read_text())
+                     ["eq7"]["b"])
+    tracked = load_model(fit_survey(sim_survey_eq7.survey, mode="attenuation",
+                                    out=tmp_path / "tracks.npz")).fit
+    record = tracked.options["b_tracks"]
+    assert tracked.options["b_known"] == pytest.approx(record["b"])
+    assert tracked.options["c_known"] == pytest.approx(record["c"])
+    assert all(e < record["tolerance"] for e in record["error"])
+    b_tracks = tracked.b.reshape(-1, 3)[0]
+    # nothing pins b: per-range grey world's own
+    monkeypatch.setattr(fit_stage, "TRACK_B_ERROR", 0.0)
+    grey = load_model(fit_survey(sim_survey_eq7.survey, mode="attenuation",
+                                 out=tmp_path / "grey.npz")).fit
+    assert "b_known" not in grey.options or grey.options["b_known"] == [None] * 3
+    b_grey = grey.b.reshape(-1, 3)[0]
+    assert np.abs(b_tracks / truth - 1).max() < 0.2
+    assert np.abs(b_tracks - truth).sum() < 0.5 * np.abs(b_grey - truth).sum()

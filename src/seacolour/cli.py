@@ -1009,6 +1009,16 @@ def report(
     typer.echo(f"report: {index}")
 
 
+def _track_b_text(tracks: dict) -> str:
+    """The tracks' b per channel, with its error and whether the fit kept it."""
+    parts = []
+    for channel, b, error, kept in zip("RGB", tracks["b"], tracks["error"],
+                                       tracks.get("kept", [False] * 3), strict=True):
+        value = "n/a" if b is None or b != b else f"{b:.3g} +/- {error:.2g}"
+        parts.append(f"{channel} {value}{' (kept)' if kept else ' (not kept)'}")
+    return ", ".join(parts)
+
+
 @app.command()
 @handle_errors
 def inspect(
@@ -1042,6 +1052,10 @@ def inspect(
         parts = ", ".join(f"{name} {count} ({100 * count / max(total, 1):.1f}%)"
                           for name, count in summary["fallbacks"].items())
         lines.append(f"fits per cell and channel: {parts}")
+        tracks = summary.get("b_tracks")
+        if tracks:
+            lines.append(f"attenuation b on {max(tracks['observations'])} SfM track "
+                         f"observations: {_track_b_text(tracks)}")
     mv = summary.get("multiview")
     if mv:
         units = "1/m" if (summary["survey"] or {}).get("range_units", "metres") == "metres" \

@@ -18,13 +18,16 @@ so normalising keeps the survey's overall brightness (the global scale is grey w
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from seacolour.errors import SeacolourError
 
-__all__ = ["ExposureFit", "exposure_from_values", "fit_exposure"]
+__all__ = ["ExposureFit", "TrackAttenuation", "attenuation_from_tracks", "exposure_from_values",
+           "fit_exposure"]
 
 _DARK = 2.0 / 255.0  # below: log luminance is mostly noise and quantisation
 _BRIGHT = 0.98  # above, in any channel: clipped, the ratio is wrong
@@ -373,6 +376,274 @@ def fit_exposure(values: np.ndarray, point: np.ndarray, image: np.ndarray,
     return fit
 
 
+@dataclass(frozen=True)
+class TrackAttenuation:
+    """Eq. 7's ``b(lambda)`` and ``c(lambda)`` measured on SfM tracks
+    (:func:`attenuation_from_tracks`).
+
+    Attributes
+    ----------
+    b : tuple of float
+        Per channel (R, G, B), in 1 / (the ranges' unit); NaN where not fitted.
+    error : tuple of float
+        Its standard error (infinite where it does not exist).
+    offset : tuple of float
+        ``c`` per channel, in the units of the exposure-normalised images.
+    observations : tuple of int
+        Observations the fit used, per channel.
+    """
+
+    b: tuple[float, float, float]
+    error: tuple[float, float, float]
+    offset: tuple[float, float, float]
+    observations: tuple[int, int, int]
+
+    def pinned(self, tolerance: float) -> tuple[bool, bool, bool]:
+        """Per channel: is ``b`` finite, not below 0 by more than 2 errors, and known to
+        ``tolerance`` (its standard error at most that)?"""
+        return tuple(bool(np.isfinite(b) and e <= tolerance and b >= -2.0 * e)
+                     for b, e in zip(self.b, self.error, strict=True))
+
+    def describe(self) -> str:
+        """``b`` per channel with its error, as ``fit`` and ``inspect`` print it."""
+        return " / ".join(f"{b:.3f} +/- {e:.3f}" for b, e in zip(self.b, self.error,
+                                                                  strict=True))
+
+
+def _frame_basis(xy: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
+    """Bilinear hat functions on a ``grid`` of nodes spanning the points ``xy``, less the
+    first (the constant belongs to the points): a smooth free pattern over the frame."""
+    nx, ny = grid
+    out = np.zeros((len(xy), nx * ny))
+    if not len(xy):
+        return out[:, 1:]
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    span = np.where(hi > lo, hi - lo, 1.0)
+    f = (xy - lo) / span * (np.array([nx, ny]) - 1)
+    f = np.clip(f, 0.0, np.array([nx, ny]) - 1 - 1e-9)
+    cell = f.astype(np.int64)
+    t = f - cell
+    rows = np.arange(len(xy))
+    for dx in (0, 1):
+        for dy in (0, 1):
+            weight = (t[:, 0] if dx else 1 - t[:, 0]) * (t[:, 1] if dy else 1 - t[:, 1])
+            np.add.at(out, (rows, (cell[:, 1] + dy) * nx + cell[:, 0] + dx), weight)
+    return out[:, 1:]
+
+
+def attenuation_from_tracks(values: np.ndarray, point: np.ndarray, image: np.ndarray,
+                            ranges: np.ndarray, xy: np.ndarray, *,
+                            offset: np.ndarray | Sequence[float] | None = None,
+                            gains: np.ndarray | None = None, grid: tuple[int, int] = (7, 5),
+                            iterations: int = 5, huber: float = 0.1,
+                            min_observations: int = 10) -> TrackAttenuation:
+    r"""Eq. 7's ``b(lambda)`` and ``c(lambda)`` from surface points seen at several ranges.
+
+    Per channel, Eq. 7 for observation j of point p (an SfM track) in image i, at frame
+    position :math:`(u, v)_j` and range :math:`d_j`, with the image's exposure :math:`g_i`:
+    :math:`I_j / g_i - c = a(u, v) R_p e^{-b d_j}`, so
+
+    .. math:: \log(I_j / g_i - c) = \log R_p + \log a(u, v)_j - b d_j + \epsilon_j,
+
+    fitted by robust least squares (Huber, then Tukey, as :func:`fit_exposure`) with a
+    reflectance per point (taken out by the within transformation), a smooth free pattern
+    over the frame for :math:`\log a` (bilinear on ``grid`` nodes) and ``b``. Each point's
+    own reflectance cancels, so coloured material at a biased range - boulder tops seen
+    from closer, crusts - does not bend ``b``, where per-range grey-world statistics
+    (Eq. 21) read it as attenuation (the paper's future work, Sec. VI). Without ``offset``,
+    ``c`` is the value in ``[0, 0.9 x`` the 2nd percentile of the samples``]`` that
+    maximises the profile likelihood of the samples themselves (the log-normal fit's
+    :math:`m \log \hat\sigma + \sum_j \log(I_j / g_i - c)`, the second term the
+    Jacobian of the log): the tracks see each point at several ranges, so the curvature of
+    :math:`\log(I - c)` in ``d`` pins ``c`` too, where the grey-world fit trades it for
+    ``b``. The error of ``b`` is the M-estimator's sandwich, clustered by image (as
+    :func:`_power_error`), at the chosen ``c``.
+
+    Parameters
+    ----------
+    values : numpy.ndarray
+        ``(M, 3)`` linear RGB samples of the observations, as the camera recorded them.
+    point, image : numpy.ndarray
+        ``(M,)`` track and image index of each observation.
+    ranges : numpy.ndarray
+        ``(M,)`` range of each observation (non-finite or <= 0: left out).
+    xy : numpy.ndarray
+        ``(M, 2)`` frame position of each observation (any linear scale).
+    offset : sequence of 3 float, optional
+        Eq. 7's ``c`` per channel, in the units of ``values / gains``, if known; by
+        default fitted (above).
+    gains : numpy.ndarray, optional
+        ``(M,)`` the exposure of each observation's image (default 1).
+    grid : (int, int), optional
+        Nodes of the frame pattern across and down.
+    iterations, huber : optional
+        Reweighting rounds and the Huber threshold in log units (:func:`fit_exposure`).
+    min_observations : int, optional
+        Images with fewer usable observations are left out.
+
+    Returns
+    -------
+    TrackAttenuation
+
+    Examples
+    --------
+    Three hundred points, each seen by three of five frames at ranges of 1.5-3.5 m, lit by a
+    vignetted light, with backscatter: ``I = a(u, v) R exp(-0.4 d) + 0.02``.
+
+    >>> rng = np.random.default_rng(0)
+    >>> point = np.repeat(np.arange(300), 3)
+    >>> image = np.concatenate([rng.choice(5, 3, replace=False) for _ in range(300)])
+    >>> xy = rng.uniform(-1, 1, (900, 2))
+    >>> d = rng.uniform(1.5, 3.5, 900)
+    >>> reflectance = rng.uniform(0.2, 0.8, 300)[point]
+    >>> light = 0.8 * np.exp(-0.3 * (xy ** 2).sum(axis=1))
+    >>> clean = light * reflectance * np.exp(-0.4 * d) + 0.02
+    >>> values = clean[:, None] * rng.lognormal(0.0, 0.01, (900, 3))  # 1% noise
+    >>> fit = attenuation_from_tracks(values, point, image, d, xy)
+    >>> bool(np.allclose(fit.b, 0.4, atol=0.03)), bool(np.allclose(fit.offset, 0.02, atol=0.005))
+    (True, True)
+    """
+    values = np.asarray(values, dtype=np.float64)
+    point = np.asarray(point, dtype=np.int64)
+    image = np.asarray(image, dtype=np.int64)
+    d = np.asarray(ranges, dtype=np.float64)
+    xy = np.asarray(xy, dtype=np.float64)
+    m = len(point)
+    if values.shape != (m, 3) or image.shape != (m,) or d.shape != (m,) or xy.shape != (m, 2):
+        raise SeacolourError("values must be (M, 3), point, image and ranges (M,) and xy "
+                             "(M, 2)")
+    g = np.ones(m) if gains is None else np.asarray(gains, dtype=np.float64)
+    n_images = int(image.max()) + 1 if m else 0
+    b, error, c, used = [np.nan] * 3, [np.inf] * 3, [0.0] * 3, [0] * 3
+    with np.errstate(invalid="ignore", divide="ignore"):
+        base = (np.isfinite(values).all(axis=1) & (values.max(axis=1) < _BRIGHT)
+                & np.isfinite(d) & (d > 0) & np.isfinite(xy).all(axis=1) & np.isfinite(g)
+                & (g > 0))
+        normalised = values / g[:, None]
+    for ch in range(3):
+        y = normalised[:, ch]
+        usable = base & (y > _DARK)
+        if not usable.any():
+            continue
+        # The observations stay the same for every c tried (the likelihoods compare).
+        c_max = 0.0 if offset is not None else 0.9 * float(np.percentile(y[usable], 2))
+        lowest = float(offset[ch]) if offset is not None else 0.0
+        usable &= y - max(c_max, lowest) > _DARK
+        for _ in range(2):  # both counts depend on each other; twice settles them
+            per_image = np.bincount(image[usable], minlength=n_images)
+            usable &= per_image[image] >= min_observations
+            per_point = np.bincount(point[usable], minlength=int(point.max()) + 1 if m else 0)
+            usable &= per_point[point] >= 2
+        usable = _largest_component(point, image, usable, n_images)
+        if np.bincount(image[usable], minlength=n_images).astype(bool).sum() < 3:
+            continue
+        span = d[usable]
+        if not span.max() - span.min() > 1e-6 * span.max():  # one range pins no b
+            continue
+        _, p_col = np.unique(point[usable], return_inverse=True)
+        _, i_col = np.unique(image[usable], return_inverse=True)
+        shared = np.column_stack([d[usable], _frame_basis(xy[usable], grid)])
+        found = _track_channel(y[usable], shared, p_col, i_col, lowest, c_max, offset is None,
+                               iterations, huber)
+        if found is not None:
+            b[ch], error[ch], c[ch] = found
+            used[ch] = int(usable.sum())
+    return TrackAttenuation(tuple(b), tuple(error), tuple(c), tuple(used))
+
+
+def _track_channel(y: np.ndarray, shared: np.ndarray, p_col: np.ndarray, i_col: np.ndarray,
+                   c_fixed: float, c_max: float, fit_c: bool, iterations: int, huber: float
+                   ) -> tuple[float, float, float] | None:
+    """One channel of :func:`attenuation_from_tracks`: ``(b, its error, c)``, or None."""
+    from scipy.optimize import minimize_scalar
+
+    def fitted(c: float) -> tuple[float, float, float] | None:
+        return _within_points(np.log(y - c), shared, p_col, i_col, iterations, huber)
+
+    def objective(c: float) -> float:
+        found = fitted(c)
+        if found is None:
+            return float("inf")
+        return len(y) * math.log(max(found[2], 1e-12)) + float(np.log(y - c).sum())
+
+    c = c_fixed
+    if not (fit_c and c_max > 0):
+        found = fitted(c)
+        return None if found is None else (-found[0], found[1], c)
+    if fitted(0.0) is None:  # degenerate columns at every c: nothing to profile
+        return None
+    best = minimize_scalar(objective, bounds=(0.0, c_max), method="bounded",
+                           options={"xatol": 1e-3 * c_max})
+    c = float(best.x) if best.fun <= objective(0.0) else 0.0
+    # The error of b includes that of c: Gauss-Newton's column for c, d log(y - c) / dc,
+    # joins the columns b is partialled on (weakly pinned c, in blue where b is small,
+    # would otherwise leave b's error far too small).
+    found = _within_points(np.log(y - c), shared, p_col, i_col, iterations, huber,
+                           nuisance=1.0 / (y - c))
+    return None if found is None else (-found[0], found[1], c)
+
+
+def _least_squares(a: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``argmin |a x - y|`` through the normal equations (a tall, thin ``a``; the minimum
+    norm solution where its columns are dependent, e.g. a frame node no point reaches)."""
+    return np.linalg.lstsq(a.T @ a, a.T @ y, rcond=None)[0]
+
+
+def _within_points(target: np.ndarray, shared: np.ndarray, p_col: np.ndarray,
+                   i_col: np.ndarray, iterations: int, huber: float,
+                   nuisance: np.ndarray | None = None) -> tuple[float, float, float] | None:
+    """Robust ``target = R[p] + shared @ coef``: the first coefficient, its error and the
+    residuals' robust scale.
+
+    The point effects are taken out by the within transformation (each point's weighted
+    mean subtracted), which leaves a small dense problem; reweighted as :func:`_solve`
+    (Huber, then Tukey). The error is the M-estimator's sandwich clustered by image, with
+    the CR1 factors (:func:`_power_error`); ``nuisance``: the linearised column of a
+    parameter fitted outside (by profiling), which the error then accounts for. None when
+    the columns are degenerate.
+    """
+    from scipy.sparse import csr_matrix
+
+    m = shared.shape[0]
+    n_p, n_i = int(p_col.max()) + 1, int(i_col.max()) + 1
+    indicator = csr_matrix((np.ones(m), (p_col, np.arange(m))), shape=(n_p, m))
+
+    def within(values: np.ndarray, w: np.ndarray) -> np.ndarray:
+        total = indicator @ w
+        mean = (indicator @ (values * w[:, None])) / np.where(total > 0, total, 1.0)[:, None]
+        return values - mean[p_col]
+
+    data = np.column_stack([target, shared])
+    weights, slopes = np.ones(m), np.ones(m)
+    rule = "squares"
+    for round_ in range(max(1, iterations)):
+        t = within(data, weights)
+        root = np.sqrt(weights)
+        coef = _least_squares(t[:, 1:] * root[:, None], t[:, 0] * root)
+        residual = t[:, 0] - t[:, 1:] @ coef
+        if round_ < iterations - 1:
+            rule = "huber" if round_ == 0 else "tukey"
+            weights = _robust_weights(residual, rule, huber)[0]
+    weights, slopes = _robust_weights(residual, rule, huber)
+    # Frisch-Waugh-Lovell: the first column partialled on the rest (and the points) with
+    # psi' weights; its sandwich error, clustered by image.
+    slopes = np.clip(slopes, 0.0, None)
+    columns = data[:, 1:] if nuisance is None else np.column_stack([data[:, 1:], nuisance])
+    t = within(columns, slopes)
+    root = np.sqrt(slopes)
+    rest = _least_squares(t[:, 1:] * root[:, None], t[:, 0] * root)
+    partial = t[:, 0] - t[:, 1:] @ rest
+    bread = float(slopes @ (partial * partial))
+    kept = float(np.count_nonzero(slopes > 0))
+    dof = kept - n_p - columns.shape[1] + 1
+    if not bread > 0 or dof < 1 or n_i < 3:
+        return None
+    scores = np.bincount(i_col, partial * weights * residual, minlength=n_i)
+    variance = float(scores @ scores) / bread ** 2 * n_i / (n_i - 1) * (kept - 1) / dof
+    scale = 1.4826 * float(np.median(np.abs(residual)))
+    return float(coef[0]), float(np.sqrt(max(variance, 0.0))), scale
+
+
 #: Least spread (std of the frames' mean log range) for a fall-off between frames.
 _FRAME_RANGE_SPREAD = 0.05
 
@@ -428,11 +699,29 @@ def _power_error(shared: np.ndarray, coefficients: np.ndarray, residual: np.ndar
     from one direction through a wide lens, so the split between the lighting's fall-off
     and vignetting can be ill-determined; this says how much.
     """
+    if not terms or n_i < 3:
+        return 0.0, float("inf")
+    covariance = _coefficient_covariance(shared, residual, weights, slopes, p_col, i_col,
+                                         n_p, n_i)
+    if covariance is None:
+        return 0.0, float("inf")
+    n_k = shared.shape[1]
+    log_d = shared[:, terms[0]] - shared[:, terms[0]].mean()
+    gradient = np.zeros(n_k)
+    gradient[list(terms)] = -(shared[:, list(terms)].T @ log_d) / max(log_d @ log_d, 1e-12)
+    slope = float(gradient @ coefficients)
+    return slope, float(np.sqrt(max(gradient @ covariance @ gradient, 0.0)))
+
+
+def _coefficient_covariance(shared: np.ndarray, residual: np.ndarray, weights: np.ndarray,
+                            slopes: np.ndarray, p_col: np.ndarray, i_col: np.ndarray,
+                            n_p: int, n_i: int) -> np.ndarray | None:
+    """The sandwich covariance of the shared coefficients of :func:`_solve`, clustered by
+    image (see :func:`_power_error`); None where it does not exist (singular bread, too few
+    degrees of freedom)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.linalg import lsqr
 
-    if not terms or n_i < 3:
-        return 0.0, float("inf")
     m, n_k = shared.shape
     slopes = np.clip(slopes, 0.0, None)
     root = np.sqrt(slopes)
@@ -451,20 +740,15 @@ def _power_error(shared: np.ndarray, coefficients: np.ndarray, residual: np.ndar
     try:
         inverse = np.linalg.inv(bread)
     except np.linalg.LinAlgError:
-        return 0.0, float("inf")
+        return None
     # CR1 small-sample factors: the clusters', and the residuals' degrees of freedom, of
     # which the point effects take a large share (a point seen 3 times leaves 2)
     kept = float(np.count_nonzero(slopes > 0))
     dof = kept - n_p - n_i - n_k + 1
     if dof < 1:
-        return 0.0, float("inf")
-    covariance = (inverse @ (scores.T @ scores) @ inverse
-                  * n_i / (n_i - 1) * (kept - 1) / dof)
-    log_d = shared[:, terms[0]] - shared[:, terms[0]].mean()
-    gradient = np.zeros(n_k)
-    gradient[list(terms)] = -(shared[:, list(terms)].T @ log_d) / max(log_d @ log_d, 1e-12)
-    slope = float(gradient @ coefficients)
-    return slope, float(np.sqrt(max(gradient @ covariance @ gradient, 0.0)))
+        return None
+    return (inverse @ (scores.T @ scores) @ inverse
+            * n_i / (n_i - 1) * (kept - 1) / dof)
 
 
 def _solve(target: np.ndarray, p_col: np.ndarray, i_col: np.ndarray, n_p: int, n_i: int,

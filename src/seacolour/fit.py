@@ -734,7 +734,8 @@ def _huber(z: np.ndarray, scale: float) -> np.ndarray:
     return np.where(np.isfinite(weight), weight, 0.0)
 
 
-def _shared_channel(cell, d, v, y, w0, n_cells, b_lo, b_hi, c_lo, c_hi, n_search):
+def _shared_channel(cell, d, v, y, w0, n_cells, b_lo, b_hi, c_lo, c_hi, n_search,
+                    b_known=None):
     """Eq. 21 with b, c shared by all cells and a* per cell, for one channel.
 
     The occupied (cell, bin) records come flat: ``cell`` index, mean range ``d``, range
@@ -744,6 +745,9 @@ def _shared_channel(cell, d, v, y, w0, n_cells, b_lo, b_hi, c_lo, c_hi, n_search
     bounded Brent in the bracket around the best, iteratively reweighted with a Huber loss
     on the records' residuals relative to the curve (outlying bins: fish, glints, a patch
     of bright sediment in a few frames).
+
+    With ``b_known`` (measured elsewhere: SfM tracks), b is that value and only ``c`` and
+    ``a*`` are fitted, with the same reweighting.
 
     Returns ``(b, c, a, x, w)``: per-cell ``a`` (before any shrinkage), and per record the
     basis ``x`` at b and the final weight ``w``.
@@ -765,13 +769,17 @@ def _shared_channel(cell, d, v, y, w0, n_cells, b_lo, b_hi, c_lo, c_hi, n_search
     w = w0
     lo, hi, points = b_lo, b_hi, n_search
     for it in range(_SHARED_ITERATIONS + 1):
-        grid = np.linspace(lo, hi, points)
-        f = [solve(bj, w)[0] for bj in grid]
-        j = int(np.argmin(f))
-        left, right = grid[max(j - 1, 0)], grid[min(j + 1, points - 1)]
-        best = minimize_scalar(lambda bb, w=w: solve(bb, w)[0], bounds=(left, right),
-                               method="bounded", options={"xatol": 1e-6 * (b_hi - b_lo)})
-        b = float(best.x) if best.fun <= f[j] else float(grid[j])
+        if b_known is not None:
+            b = float(b_known)
+        else:
+            grid = np.linspace(lo, hi, points)
+            f = [solve(bj, w)[0] for bj in grid]
+            j = int(np.argmin(f))
+            left, right = grid[max(j - 1, 0)], grid[min(j + 1, points - 1)]
+            best = minimize_scalar(lambda bb, w=w: solve(bb, w)[0], bounds=(left, right),
+                                   method="bounded",
+                                   options={"xatol": 1e-6 * (b_hi - b_lo)})
+            b = float(best.x) if best.fun <= f[j] else float(grid[j])
         c, a, x, res = state(b, w)
         if it == _SHARED_ITERATIONS:
             break
@@ -809,9 +817,11 @@ def _records(moments: np.ndarray, robust: bool) -> tuple[np.ndarray, ...]:
 
 def _fit_shared(moments: np.ndarray, cell_shape: tuple[int, int], b_lo: float, b_hi: float,
                 c_lo: float, c_hi: float, n_search: int, min_count: float, min_bins: int,
-                min_spread: float, min_r2: float, robust: bool
+                min_spread: float, min_r2: float, robust: bool,
+                b_known: np.ndarray | None = None, c_known: np.ndarray | None = None
                 ) -> tuple[np.ndarray, ...]:
-    """``fit_attenuation(share="image")``: shared b, c per channel; shrunk per-cell a*."""
+    """``fit_attenuation(share="image")``: shared b, c per channel; shrunk per-cell a*
+    (``b_known``, ``c_known``: per channel, b and c where finite)."""
     n_cells, nb, _ = moments.shape
     hc, wc = cell_shape
     out = [np.zeros((n_cells, 3)) for _ in range(5)] + [np.zeros((n_cells, 3), np.uint8)]
@@ -849,8 +859,12 @@ def _fit_shared(moments: np.ndarray, cell_shape: tuple[int, int], b_lo: float, b
         y = rec[:, 3 + ch] / n
         s2 = np.maximum(rec[:, 6 + ch] / n - y * y, 0.0)
         s_cell, s_n, s_d, s_v, s_rec, s_w0, s_cells = search
+        known = None if b_known is None or not np.isfinite(b_known[ch]) \
+            else min(max(float(b_known[ch]), b_lo), b_hi)
+        c_range = (c_lo, c_hi) if c_known is None or not np.isfinite(c_known[ch]) \
+            else (min(max(float(c_known[ch]), c_lo), c_hi),) * 2
         b, c, a_s, x, w = _shared_channel(s_cell, s_d, s_v, s_rec[:, 3 + ch] / s_n, s_w0,
-                                          s_cells, b_lo, b_hi, c_lo, c_hi, n_search)
+                                          s_cells, b_lo, b_hi, *c_range, n_search, known)
         if block > 1:
             # a* per cell at the shared b, c, with one Huber step on this grid's records.
             x = np.exp(-b * d) * (1.0 + 0.5 * b * b * v)
@@ -876,7 +890,7 @@ def _fit_shared(moments: np.ndarray, cell_shape: tuple[int, int], b_lo: float, b
         # R^2 is against each cell's own constant: what the range explains.
         total_r2 = 1.0 - rss.sum() / cyy.sum() if cyy.sum() > 0 else 0.0
         tol = 1e-3 * (b_hi - b_lo)
-        if (b <= b_lo + tol or b >= b_hi - tol) and total_r2 < min_r2:
+        if known is None and (b <= b_lo + tol or b >= b_hi - tol) and total_r2 < min_r2:
             out_reason[:, ch] = BOUND
             continue
         # Shrink each cell's a* toward the pooled a* of its neighbourhood in proportion to
@@ -917,6 +931,8 @@ def fit_attenuation(stats: SurveyStats, *, share: str = "image",
                     c_bounds: tuple[float, float] = (0.0, 1.0), min_count: int = 30,
                     min_bins: int = 4, min_spread: float | None = None, min_r2: float = 0.5,
                     search_points: int = 16, robust: bool = False,
+                    b_known: Sequence[float] | np.ndarray | None = None,
+                    c_known: Sequence[float] | np.ndarray | None = None,
                     mapper: Mapper | None = None, row_chunk: int = 16) -> AttenuationFit:
     r"""Fit the attenuation model of Eq. 21-22: per channel, b and c shared, a* per cell.
 
@@ -1032,6 +1048,13 @@ def fit_attenuation(stats: SurveyStats, *, share: str = "image",
         fits (the shared fit always has the Huber loss). Colour
         spread over a contiguous band of ranges still reads as attenuation: no per-pixel
         fit can tell them apart (mode ``multiview`` can).
+    b_known : sequence of 3 float, optional
+        ``share="image"``: the attenuation per channel, measured elsewhere (NaN: fitted
+        here), e.g. on SfM tracks (:func:`seacolour.exposure.attenuation_from_tracks`),
+        where each point's own reflectance cancels. Clipped to ``b_bounds``; only ``c`` and
+        ``a*`` are then fitted.
+    c_known : sequence of 3 float, optional
+        Likewise the offset ``c`` per channel (NaN: fitted), clipped to ``c_bounds``.
     mapper : callable, optional
         ``mapper(func, jobs)`` returning ``[func(job) for job in jobs]`` in order, e.g. a
         :meth:`seacolour.scheduler.Scheduler.map`: with ``share="cell"`` the cells are then
@@ -1101,6 +1124,8 @@ def fit_attenuation(stats: SurveyStats, *, share: str = "image",
     if min_spread < 0:
         raise SeacolourError(f"min_spread must be >= 0, got {min_spread!r}")
     check_positive_int("row_chunk", row_chunk)
+    b_known, c_known = (_check_known(name, value, share)
+                        for name, value in (("b_known", b_known), ("c_known", c_known)))
     kernel_args = (b_lo, b_hi, c_lo, c_hi, int(search_points), float(min_count),
                    int(min_bins), float(min_spread), float(min_r2))
     moments = stats.bin_moments.reshape(n_cells, nb, 9)
@@ -1123,7 +1148,8 @@ def fit_attenuation(stats: SurveyStats, *, share: str = "image",
         # and the residual, summed over many cells, has no noise-made local minima.
         out_a, out_b, out_c, out_sr, out_r2, out_reason = _fit_shared(
             moments, (hc, wc), b_lo, b_hi, c_lo, c_hi, 2 * int(search_points),
-            float(min_count), int(min_bins), float(min_spread), float(min_r2), bool(robust))
+            float(min_count), int(min_bins), float(min_spread), float(min_r2), bool(robust),
+            b_known, c_known)
     elif robust:
         out_a, out_b, out_c, out_sr, out_r2, out_reason = _robust_fit(moments, run)
     else:
@@ -1147,12 +1173,31 @@ def fit_attenuation(stats: SurveyStats, *, share: str = "image",
                "min_bins": int(min_bins), "min_spread": float(min_spread),
                "min_r2": float(min_r2), "search_points": int(search_points),
                "robust": bool(robust)}
+    for name, known in (("b_known", b_known), ("c_known", c_known)):
+        if known is not None:
+            options[name] = [None if not np.isfinite(v) else float(v) for v in known]
     return AttenuationFit(
         height=stats.height, width=stats.width, grid=stats.grid, edges=stats.edges.copy(),
         a_star=a_star.astype(np.float32), b=b.astype(np.float32), c=c.astype(np.float32),
         sigma_r=sigma_r.astype(np.float32), r2=r2.astype(np.float32), reason=reason.copy(),
         samples=stats.bin_count.sum(axis=2).astype(np.int64), options=options,
         diagnostics=diagnostics)
+
+
+def _check_known(name: str, value: object, share: str) -> np.ndarray | None:
+    """``b_known``/``c_known``: None, or 3 finite-or-NaN numbers, with ``share="image"``."""
+    if value is None:
+        return None
+    try:
+        known = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        known = np.full(0, np.nan)
+    if known.shape != (3,) or np.isinf(known).any():
+        raise SeacolourError(f"{name} must be 3 numbers (NaN: fit that channel's), got "
+                             f"{value!r}")
+    if share != "image":
+        raise SeacolourError(f"{name} needs share='image', got share={share!r}")
+    return known
 
 
 def _check_bounds(name: str, bounds: object) -> tuple[float, float]:

@@ -10,9 +10,10 @@ the modes asked for, and for ``auto`` the choice among them
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +21,13 @@ import numpy as np
 from seacolour.checks import check_choice, check_new_file
 from seacolour.correct import CorrectionParams, correction_params
 from seacolour.correspondence import Tracks, read_tracks, sample_box
-from seacolour.exposure import ExposureFit, exposure_from_values, fit_exposure
-from seacolour.fit import fit_attenuation
+from seacolour.exposure import (
+    ExposureFit,
+    attenuation_from_tracks,
+    exposure_from_values,
+    fit_exposure,
+)
+from seacolour.fit import AttenuationFit, fit_attenuation
 from seacolour.guard import OutputPathError, check_output, check_output_folder, output_lock
 from seacolour.layout import MODEL_NAME
 from seacolour.model import save_model
@@ -206,11 +212,15 @@ def _fit_locked(found: Survey, path: Path, mode: str, fitting: FitOptions,
     scheduler = Scheduler.of(execution.scheduler, execution.workers)
     size = _image_size(found.items, options, strict)
     tracks = _survey_tracks(found, seed, needed=mode == "auto" or exposure == "tracks")
-    gains = _exposure(found, tracks, exposure, options, size, scheduler, strict, progress)
-    summary = read_ranges_summary(found.root)
-    items = _without_suspect_ranges(sample_items(found.items, sample, seed), summary)
     has_ranges = bool(found.items) and len(found.without_range) < len(found.items)
     not_applicable = _not_applicable(found, has_ranges, tracks) if mode == "auto" else {}
+    # The tracks' samples (one read of the registered images), for the exposure fit when
+    # EXIF has none and for the attenuation measured on the tracks; read once, if at all.
+    samples = functools.cache(lambda: None if tracks is None else _track_samples(
+        found, tracks, options, size, scheduler, strict))
+    gains = _exposure(found, tracks, samples, exposure)
+    summary = read_ranges_summary(found.root)
+    items = _without_suspect_ranges(sample_items(found.items, sample, seed), summary)
     wants_mv = any(MODES[m].needs_geometry for m in _fitted_for(mode, not_applicable))
     observer = _surface_observer(found, seed) if wants_mv else None
     rig = _rig(fitting.rig)
@@ -228,15 +238,15 @@ def _fit_locked(found: Survey, path: Path, mode: str, fitting: FitOptions,
             not_applicable.setdefault(name, "no known range in any range map")
     # range modes' models keep the paper's fit too (multiview's: so that `run --compare` can
     # show both)
-    fit = (fit_attenuation(stats, robust=fitting.robust,
-                           mapper=lambda func, jobs: scheduler.map(func, jobs))
+    fit = (_attenuation(stats, fitting, scheduler, samples(), gains)
            if any(MODES[m].needs_fit or MODES[m].needs_ranges
                   for m in _fitted_for(mode, not_applicable))
            else None)
     multiview = (_calibrate_multiview(found, mode, observer, gathered, rig, lighting, gains,
                                       not_applicable)
                  if observer is not None else None)
-    description = _survey_description(found, gathered, summary, gains, mode, sample, seed)
+    description = _survey_description(found, gathered, summary, gains, mode, sample, seed,
+                                      fit)
     for warning in description["assumptions"]:
         log.warning("fit: %s", warning)
     # auto: the unverified pick until the candidates are scored
@@ -283,8 +293,8 @@ def _calibrate_multiview(found: Survey, mode: str, observer: SurfaceObserver,
 
 
 def _survey_description(found: Survey, gathered: StatsPass, summary: dict | None,
-                        gains: ExposureFit | None, mode: str, sample: int | None, seed: int
-                        ) -> dict:
+                        gains: ExposureFit | None, mode: str, sample: int | None, seed: int,
+                        fit: AttenuationFit | None = None) -> dict:
     """The survey's description the model file keeps (images used, range units, skipped
     files, the assumptions the survey breaks, what the robust statistics left out)."""
     stats = gathered.stats
@@ -293,7 +303,7 @@ def _survey_description(found: Survey, gathered: StatsPass, summary: dict | None
     return {"root": str(found.root.resolve()), "images": len(found.items),
             "images_used": stats.n_images, "sample_seed": seed if sample else None,
             "range_units": units, "skipped": gathered.skipped,
-            "assumptions": _assumptions(stats, gains, mode),
+            "assumptions": _assumptions(stats, gains, mode, fit),
             "outliers": _outlier_record(stats)}
 
 
@@ -343,25 +353,24 @@ def _survey_tracks(found: Survey, seed: int, needed: bool) -> Tracks | None:
         return None
 
 
-def _exposure(found: Survey, tracks: Tracks | None, source: str,
-              options: ImageOptions | None, size: tuple[int, int], scheduler: Scheduler,
-              strict: bool, progress: Progress | None) -> ExposureFit | None:
-    """Per-image exposures: recorded in EXIF, or fitted to the SfM tracks' luminance."""
-    if source == "off":
-        return None
-    if source in ("auto", "exif"):
-        recorded = exposure_from_values(
-            {item.stem: _recorded_exposure(item.image) for item in found.items})
-        if recorded is not None:
-            return recorded
-        if source == "exif":
-            raise SurveyError(f"{found.images_dir}: not every image records its exposure "
-                              "(EXIF ExposureTime, FNumber and ISO); use --exposure tracks")
-    if tracks is None:
-        if source == "tracks":
-            raise SurveyError(f"{found.root}: --exposure tracks needs the SfM model's tracks "
-                              "(sfm/ with points3D)")
-        return None
+@dataclasses.dataclass(frozen=True)
+class TrackSamples:
+    """Raw box samples of the fit part of the SfM tracks (the held-out part stays unseen):
+    per observation, its value, point, image (an index of ``stems``) and covariates (log
+    range, range, then a quadratic over the frame: :func:`_track_sample_job`)."""
+
+    stems: list[str]
+    values: np.ndarray
+    point: np.ndarray
+    image: np.ndarray
+    covariates: np.ndarray
+
+
+def _track_samples(found: Survey, tracks: Tracks, options: ImageOptions | None,
+                   size: tuple[int, int], scheduler: Scheduler, strict: bool
+                   ) -> TrackSamples | None:
+    """One read of the registered images for their tracks' samples (None: fewer than two
+    images, or no observation)."""
     items = [item for item in found.items if item.image.name in tracks.names]
     if len(items) < 2:
         return None
@@ -378,13 +387,84 @@ def _exposure(found: Survey, tracks: Tracks | None, source: str,
             extra.append(covariates)
     if not values:
         return None
-    extra = np.concatenate(extra)
+    return TrackSamples(stems, np.concatenate(values), np.concatenate(point),
+                        np.concatenate(image), np.concatenate(extra))
+
+
+#: Largest standard error of the tracks' b, times the survey's mean range (scale-free:
+#: 0.02/m at 2.5 m), for it to replace Eq. 21's own (the simulator's eq7 preset: 0.001-0.002
+#: times; its per-range grey world read b 30% low, 0.32 against 0.45).
+TRACK_B_ERROR = 0.05
+
+
+def _attenuation(stats: SurveyStats, fitting: FitOptions, scheduler: Scheduler,
+                 samples: TrackSamples | None, gains: ExposureFit | None) -> AttenuationFit:
+    """The paper's attenuation fit (Eq. 21-22), with ``b`` and ``c`` measured on the SfM
+    tracks where they pin them (:func:`seacolour.exposure.attenuation_from_tracks`):
+    per-range grey world reads coloured material at a biased range as attenuation, and
+    trades ``c`` for ``b``; on the tracks each point's own reflectance cancels. Grey world
+    then fits ``a*`` per cell (and b, c where the tracks do not pin them)."""
+    def mapper(func, jobs):
+        return scheduler.map(func, jobs)
+
+    if samples is None or not np.isfinite(samples.covariates[:, 1]).any():
+        return fit_attenuation(stats, robust=fitting.robust, mapper=mapper)
+    scale = np.array([1.0 if gains is None else gains.gain(stem) for stem in samples.stems])
+    tolerance = TRACK_B_ERROR / _mean_range(stats)
+    measured = attenuation_from_tracks(samples.values, samples.point, samples.image,
+                                       samples.covariates[:, 1], samples.covariates[:, 3:5],
+                                       gains=scale[samples.image])
+    pinned = measured.pinned(tolerance)
+    fit = fit_attenuation(
+        stats, robust=fitting.robust, mapper=mapper,
+        b_known=[b if ok else np.nan for b, ok in zip(measured.b, pinned, strict=True)],
+        c_known=[c if ok else np.nan for c, ok in zip(measured.offset, pinned, strict=True)])
+    log.info("fit: attenuation b on the SfM tracks: %s (kept where the error is at most "
+             "%.3g)", measured.describe(), tolerance)
+
+    def finite(values):
+        return [float(v) if np.isfinite(v) else None for v in values]
+
+    return dataclasses.replace(fit, options={**fit.options, "b_tracks": {
+        "b": finite(measured.b), "error": finite(measured.error),
+        "c": finite(measured.offset), "observations": list(measured.observations),
+        "tolerance": tolerance}})
+
+
+def _mean_range(stats: SurveyStats) -> float:
+    """The count-weighted mean range of the survey's binned samples."""
+    count = float(stats.bin_count.sum())
+    return float(stats.bin_moments[..., 1].sum()) / count if count > 0 else 1.0
+
+
+def _exposure(found: Survey, tracks: Tracks | None,
+              samples: Callable[[], TrackSamples | None], source: str) -> ExposureFit | None:
+    """Per-image exposures: recorded in EXIF, or fitted to the SfM tracks' luminance
+    (``samples()``: the tracks' samples, read when first asked for)."""
+    if source == "off":
+        return None
+    if source in ("auto", "exif"):
+        recorded = exposure_from_values(
+            {item.stem: _recorded_exposure(item.image) for item in found.items})
+        if recorded is not None:
+            return recorded
+        if source == "exif":
+            raise SurveyError(f"{found.images_dir}: not every image records its exposure "
+                              "(EXIF ExposureTime, FNumber and ISO); use --exposure tracks")
+    if tracks is None:
+        if source == "tracks":
+            raise SurveyError(f"{found.root}: --exposure tracks needs the SfM model's tracks "
+                              "(sfm/ with points3D)")
+        return None
+    samples = samples()
+    if samples is None:
+        return None
+    extra = samples.covariates
     ranged = bool(np.isfinite(extra[:, :2]).any())
     if not ranged:
         extra = extra[:, 2:3]  # no range maps: radial vignetting only
-    fitted = fit_exposure(np.concatenate(values), np.concatenate(point),
-                          np.concatenate(image), stems, covariates=extra,
-                          range_terms=(0, 1) if ranged else (),
+    fitted = fit_exposure(samples.values, samples.point, samples.image, samples.stems,
+                          covariates=extra, range_terms=(0, 1) if ranged else (),
                           lighting_terms=(3, 4, 5, 6) if ranged else ())
     if fitted.source == "none":
         return None
@@ -442,9 +522,20 @@ def _not_applicable(found: Survey, has_ranges: bool, tracks: Tracks | None) -> d
     return reasons
 
 
-def _assumptions(stats: SurveyStats, exposure: ExposureFit | None, mode: str) -> list[str]:
+def _assumptions(stats: SurveyStats, exposure: ExposureFit | None, mode: str,
+                 fit: AttenuationFit | None = None) -> list[str]:
     """The paper's assumptions that this survey breaks, each with the number that shows it."""
     out = []
+    tracks = (fit.options.get("b_tracks") if fit is not None else None) or {}
+    loose = [(channel, error) for channel, error, known in zip(
+        "RGB", tracks.get("error") or [], fit.options.get("b_known") or [None] * 3,
+        strict=False) if known is None] if tracks else []
+    if loose and (mode == "auto" or MODES[mode].needs_fit):
+        errors = ", ".join(f"{channel} {'n/a' if error is None else f'+/- {error:.2g}'}"
+                           for channel, error in loose)
+        out.append(f"the SfM tracks do not pin the attenuation b ({errors}; kept at "
+                   f"+/- {tracks['tolerance']:.2g} or less): there b is per-range grey "
+                   "world's (Eq. 21), which reads colour at a biased range as attenuation")
     per_pixel = int(np.median(stats.pixel_count)) if stats.pixel_count.size else 0
     if per_pixel < MIN_IMAGES_PER_PIXEL and (mode == "auto" or MODES[mode].per_pixel):
         out.append(f"only {per_pixel} images per pixel (the per-pixel statistics of Eq. 15-22 "
@@ -458,7 +549,7 @@ def _assumptions(stats: SurveyStats, exposure: ExposureFit | None, mode: str) ->
             lo, hi = edges[occupied[0]], edges[occupied[-1] + 1]
             if hi < 1.25 * lo:
                 out.append(f"little range variation: 98% of the range samples lie between "
-                           f"{lo:.2f} and {hi:.2f} (Eq. 21 cannot separate attenuation from "
+                           f"{lo:.3g} and {hi:.3g} (Eq. 21 cannot separate attenuation from "
                            "reflectance without it)")
     evidence = exposure.lighting_evidence if exposure is not None \
         and exposure.source == "correspondences" and (
