@@ -37,6 +37,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_pipeline import cached_survey  # noqa: E402
 from seacolour.evaluate import evaluate_survey  # noqa: E402
+from seacolour.fit import fit_attenuation  # noqa: E402
 from seacolour.model import load_model  # noqa: E402
 from seacolour.pipeline import correct_survey, fit_survey  # noqa: E402
 from seacolour.simulate import PRESETS  # noqa: E402
@@ -72,6 +73,12 @@ def scores(metrics: dict) -> dict:
             "held": metrics.get("held_out_index", {}).get("mean", float("nan"))}
 
 
+def _grey_world_only(stats, fitting, scheduler, samples, gains):
+    """The attenuation fit as before #13's tracks: b and c from per-range grey world."""
+    return fit_attenuation(stats, robust=fitting.robust,
+                           mapper=lambda func, jobs: scheduler.map(func, jobs))
+
+
 def one_preset(preset: str, n_images: int, size: tuple[int, int], tmp: Path) -> dict:
     survey = cached_survey(n_images, size, 0, preset)
     truth = survey.parent / f"{survey.name}-truth"
@@ -80,13 +87,13 @@ def one_preset(preset: str, n_images: int, size: tuple[int, int], tmp: Path) -> 
     model = fit_survey(survey, mode="attenuation", out=tmp / "attenuation.npz", sample=None)
     params = load_model(model)
     # the same fit with b and c left to per-range grey world (nothing pinned by the tracks)
-    kept = fit_stage.TRACK_B_ERROR
-    fit_stage.TRACK_B_ERROR = 0.0
+    measured = fit_stage._attenuation
+    fit_stage._attenuation = _grey_world_only
     try:
         grey = load_model(fit_survey(survey, mode="attenuation", out=tmp / "grey.npz",
                                      sample=None))
     finally:
-        fit_stage.TRACK_B_ERROR = kept
+        fit_stage._attenuation = measured
     for mode, source in (("pixel", params.with_mode("pixel")), ("attenuation", params),
                          ("grey-world b", grey)):
         correct_survey(survey, source, tmp / mode)
@@ -121,7 +128,9 @@ def report(preset: str, result: dict) -> None:
         print("  b on the SfM tracks " + " / ".join(
             "n/a" if b is None else f"{b:.4f} +/- {e:.4f}"
             for b, e in zip(tracks["b"], tracks["error"], strict=True))
-              + f" (kept at +/- {tracks['tolerance']:.4f} or less)")
+              + " (weights " + " / ".join(f"{w:.2f}" for w in tracks["weight"])
+              + "; grey world's +/- " + " / ".join(
+                  f"{e:.4f}" for e in tracks["grey_world_error"]) + ")")
     if result["true_c"] is not None:
         print("  attenuation c (median over cells) "
               + " / ".join(f"{v:.4f}" for v in result["c"]) + "   true "

@@ -46,7 +46,7 @@ def test_tracks_measure_b_and_c_where_albedo_follows_range():
     assert np.allclose(fit.b, B, rtol=0.05)
     assert all(0.0 <= c < 0.05 for c in fit.offset)
     assert fit.offset[0] == pytest.approx(C[0], rel=0.2)
-    assert all(fit.pinned(0.01)) and min(fit.observations) > 0.9 * len(point)
+    assert min(fit.weights(0.01)) > 0.8 and min(fit.observations) > 0.9 * len(point)
     assert "+/-" in fit.describe()
 
 
@@ -90,7 +90,7 @@ def test_tracks_from_one_range_do_not_pin_b():
                                           relief=0.0, frame_noise=0.2)
     d = np.full_like(d, 2.0) + np.random.default_rng(5).normal(0, 1e-4, len(d))
     fit = attenuation_from_tracks(values, point, image, d, xy)
-    assert not any(fit.pinned(0.02))
+    assert max(fit.weights(0.02)) < 0.01
 
 
 def test_too_few_images_leave_b_unknown():
@@ -98,7 +98,7 @@ def test_too_few_images_leave_b_unknown():
     keep = image < 2
     fit = attenuation_from_tracks(values[keep], point[keep], image[keep], d[keep], xy[keep])
     assert np.isnan(fit.b).all() and fit.observations == (0, 0, 0)
-    assert not any(fit.pinned(1.0))
+    assert fit.weights(1.0) == (0.0, 0.0, 0.0)
 
 
 def test_shapes_are_checked():
@@ -107,7 +107,12 @@ def test_shapes_are_checked():
                                 np.zeros((4, 2)))
 
 
-def test_pinned_needs_a_small_error_and_no_significant_negative_b():
+def test_weights_follow_the_errors_and_refuse_a_significantly_negative_b():
     fit = TrackAttenuation((0.4, -0.1, np.nan), (0.01, 0.01, 0.0), (0.0, 0.0, 0.0), (9, 9, 0))
-    assert fit.pinned(0.02) == (True, False, False)
-    assert fit.pinned(0.005) == (False, False, False)
+    assert fit.weights(0.02) == pytest.approx((0.8, 0.0, 0.0))
+    assert fit.weights(0.01) == pytest.approx((0.5, 0.0, 0.0))
+    assert fit.weights(0.0) == (0.0, 0.0, 0.0)  # nothing weighs against a certain prior
+    assert TrackAttenuation((0.4,) * 3, (0.0,) * 3, (0.0,) * 3, (9,) * 3).weights(0.01) == \
+        (1.0, 1.0, 1.0)
+    with pytest.raises(SeacolourError, match="prior_error must be >= 0, got -1"):
+        fit.weights(-1)

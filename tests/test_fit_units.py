@@ -10,7 +10,6 @@ import pytest
 
 from seacolour.model import load_model
 from seacolour.pipeline import correct_survey, fit_survey
-from seacolour.stages import fit as fit_stage
 from seacolour.survey import discover_survey, read_image, read_range, write_range
 
 
@@ -51,25 +50,23 @@ def test_ranges_in_model_units_give_the_same_images(sim_survey_eq7, tmp_path, k)
     assert np.abs(outputs["units"] - outputs["metres"]).max() < 2e-4
 
 
-def test_attenuation_is_measured_on_the_tracks_where_they_pin_it(sim_survey_eq7, tmp_path,
-                                                                 monkeypatch):
+def test_attenuation_is_measured_on_the_tracks_where_they_pin_it(sim_survey_eq7, tmp_path):
     """On the Eq. 7 survey, boulder tops seen from closer make per-range grey world read b
-    low; the SfM tracks, where each point's albedo cancels, bring b nearer the truth, and
-    the model records what they measured."""
+    low; the SfM tracks, where each point's albedo cancels, pin b to a small error and
+    disagree with grey world by far more, so b and c are nearly the tracks'
+    (inverse-variance weights, grey world's error at least the disagreement), b nearer
+    the truth; the model records what both measured."""
     truth = np.array(json.loads((sim_survey_eq7.truth / "params.json").read_text())
                      ["eq7"]["b"])
     tracked = load_model(fit_survey(sim_survey_eq7.survey, mode="attenuation",
                                     out=tmp_path / "tracks.npz")).fit
     record = tracked.options["b_tracks"]
-    assert tracked.options["b_known"] == pytest.approx(record["b"])
-    assert tracked.options["c_known"] == pytest.approx(record["c"])
-    assert all(e < record["tolerance"] for e in record["error"])
-    b_tracks = tracked.b.reshape(-1, 3)[0]
-    # nothing pins b: per-range grey world's own
-    monkeypatch.setattr(fit_stage, "TRACK_B_ERROR", 0.0)
-    grey = load_model(fit_survey(sim_survey_eq7.survey, mode="attenuation",
-                                 out=tmp_path / "grey.npz")).fit
-    assert "b_known" not in grey.options or grey.options["b_known"] == [None] * 3
-    b_grey = grey.b.reshape(-1, 3)[0]
+    weight = np.array(record["weight"])
+    assert (weight > 0.5).all() and (weight < 1).all()
+    assert weight[1:].min() > 0.9  # G, B: grey world's b 2-4x the truth, the tracks' near it
+    for known, mine, grey in (("b_known", "b", "grey_world_b"), ("c_known", "c", "grey_world_c")):
+        expected = weight * np.array(record[mine]) + (1 - weight) * np.array(record[grey])
+        assert tracked.options[known] == pytest.approx(expected.tolist())
+    b_tracks, b_grey = tracked.b.reshape(-1, 3)[0], np.array(record["grey_world_b"])
     assert np.abs(b_tracks / truth - 1).max() < 0.2
     assert np.abs(b_tracks - truth).sum() < 0.5 * np.abs(b_grey - truth).sum()

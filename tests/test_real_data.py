@@ -51,6 +51,17 @@ def test_whitepoint_sfm_then_run_with_defaults(tmp_path):
     assert model.exposure.lighting_evidence in ("none", "unclear"), model.exposure.fall_off
     assert "+/-" in notes and "fits sunlight only" in notes
     assert "auto-exposure?" not in notes
+    # the paper's b: the tracks' and grey world's, combined by their errors (which the model
+    # records); a channel where the tracks weigh less than half is named in the notes
+    tracks = model.fit.options["b_tracks"]
+    for ch, (weight, used) in enumerate(zip(tracks["weight"], model.fit.options.get(
+            "b_known") or [None] * 3, strict=True)):
+        assert 0.0 <= weight <= 1.0
+        if used is not None and tracks["grey_world_b"][ch] is not None:
+            expected = weight * tracks["b"][ch] + (1 - weight) * tracks["grey_world_b"][ch]
+            assert used == pytest.approx(expected)
+        if weight < 0.5:
+            assert f"{'RGB'[ch]} +/- " in notes and "less well than per-range grey" in notes
     # JPEG in, JPEG out: same names, size and 8-bit sRGB encoding
     for source in sorted((survey / "images").iterdir()):
         out = tmp_path / "run" / "images" / source.name

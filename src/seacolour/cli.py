@@ -1010,13 +1010,18 @@ def report(
 
 
 def _track_b_text(tracks: dict) -> str:
-    """The tracks' b per channel, with its error and whether the fit kept it."""
+    """The tracks' b per channel with its error and weight, grey world's, and the b used."""
+    def values(key: str) -> str:
+        return " / ".join("n/a" if v is None or v != v else f"{v:.3g}"
+                          for v in tracks.get(key) or [None] * 3)
+
     parts = []
-    for channel, b, error, kept in zip("RGB", tracks["b"], tracks["error"],
-                                       tracks.get("kept", [False] * 3), strict=True):
+    for channel, b, error, weight in zip("RGB", tracks["b"], tracks["error"],
+                                         tracks.get("weight") or [0.0] * 3, strict=True):
         value = "n/a" if b is None or b != b else f"{b:.3g} +/- {error:.2g}"
-        parts.append(f"{channel} {value}{' (kept)' if kept else ' (not kept)'}")
-    return ", ".join(parts)
+        parts.append(f"{channel} {value} (weight {100 * weight:.0f}%)")
+    return (f"{', '.join(parts)}; per-range grey world's {values('grey_world_b')} "
+            f"(+/- {values('grey_world_error')}); used {values('used')}")
 
 
 @app.command()

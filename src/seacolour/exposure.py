@@ -398,11 +398,26 @@ class TrackAttenuation:
     offset: tuple[float, float, float]
     observations: tuple[int, int, int]
 
-    def pinned(self, tolerance: float) -> tuple[bool, bool, bool]:
-        """Per channel: is ``b`` finite, not below 0 by more than 2 errors, and known to
-        ``tolerance`` (its standard error at most that)?"""
-        return tuple(bool(np.isfinite(b) and e <= tolerance and b >= -2.0 * e)
-                     for b, e in zip(self.b, self.error, strict=True))
+    def weights(self, prior_error: float) -> tuple[float, float, float]:
+        """Per channel, the share of the tracks' ``b`` in an inverse-variance combination
+        with another estimate whose error is ``prior_error``: ``prior_error**2 /
+        (prior_error**2 + error**2)``; 0 where ``b`` is not finite or is below 0 by more
+        than 2 errors (no attenuation is negative).
+
+        Examples
+        --------
+        >>> fit = TrackAttenuation((0.4, 0.3, -0.1), (0.01, 0.03, 0.01), (0, 0, 0), (9, 9, 9))
+        >>> [round(w, 2) for w in fit.weights(0.01)]
+        [0.5, 0.1, 0.0]
+        """
+        if not prior_error >= 0:
+            raise SeacolourError(f"prior_error must be >= 0, got {prior_error!r}")
+        out = []
+        for b, e in zip(self.b, self.error, strict=True):
+            usable = bool(np.isfinite(b) and np.isfinite(e) and b >= -2.0 * e)
+            total = prior_error ** 2 + e ** 2 if usable else 0.0
+            out.append(prior_error ** 2 / total if usable and total > 0 else 0.0)
+        return tuple(out)
 
     def describe(self) -> str:
         """``b`` per channel with its error, as ``fit`` and ``inspect`` print it."""

@@ -593,8 +593,7 @@ def model_summary(params: CorrectionParams) -> dict:
             summary["parameters"][name] = spread(getattr(fit, name), fitted)
         if isinstance(fit.options.get("b_tracks"), dict):
             summary["b_tracks"] = {**fit.options["b_tracks"],
-                                   "kept": [v is not None
-                                            for v in fit.options.get("b_known") or [None] * 3]}
+                                   "used": fit.options.get("b_known") or [None] * 3}
     if params.multiview is not None:
         summary["multiview"] = params.multiview.summary()
     if params.exposure is not None:

@@ -391,36 +391,59 @@ def _track_samples(found: Survey, tracks: Tracks, options: ImageOptions | None,
                         np.concatenate(image), np.concatenate(extra))
 
 
-#: Largest standard error of the tracks' b, times the survey's mean range (scale-free:
-#: 0.02/m at 2.5 m), for it to replace Eq. 21's own (the simulator's eq7 preset: 0.001-0.002
-#: times; its per-range grey world read b 30% low, 0.32 against 0.45).
-TRACK_B_ERROR = 0.05
+#: The error assumed of per-range grey world's ``b`` (Eq. 21), times the survey's mean range
+#: (scale-free: 0.02/m at 2.5 m): the tracks' ``b`` and grey world's are combined by inverse
+#: variance with it, so the tracks' count in proportion to how well they pin ``b``, with no
+#: threshold to flip at. Grey world's error is a bias (coloured material at a biased range
+#: reads as attenuation): on the simulator's eq7 preset it read b 30% low (0.32 against
+#: 0.45, 0.13 times the mean range of 2.6), where the tracks' errors are 0.004-0.006 times.
+GREY_WORLD_B_ERROR = 0.05
 
 
 def _attenuation(stats: SurveyStats, fitting: FitOptions, scheduler: Scheduler,
                  samples: TrackSamples | None, gains: ExposureFit | None) -> AttenuationFit:
     """The paper's attenuation fit (Eq. 21-22), with ``b`` and ``c`` measured on the SfM
-    tracks where they pin them (:func:`seacolour.exposure.attenuation_from_tracks`):
-    per-range grey world reads coloured material at a biased range as attenuation, and
-    trades ``c`` for ``b``; on the tracks each point's own reflectance cancels. Grey world
-    then fits ``a*`` per cell (and b, c where the tracks do not pin them)."""
+    tracks too (:func:`seacolour.exposure.attenuation_from_tracks`): per-range grey world
+    reads coloured material at a biased range as attenuation, and trades ``c`` for ``b``; on
+    the tracks each point's own reflectance cancels. Per channel, the two are combined by
+    inverse variance (grey world's error :data:`GREY_WORLD_B_ERROR` / the mean range, the
+    tracks' their standard error); grey world then fits ``a*`` per cell at that ``b``, ``c``.
+    """
     def mapper(func, jobs):
         return scheduler.map(func, jobs)
 
+    grey = fit_attenuation(stats, robust=fitting.robust, mapper=mapper)
     if samples is None or not np.isfinite(samples.covariates[:, 1]).any():
-        return fit_attenuation(stats, robust=fitting.robust, mapper=mapper)
+        return grey
     scale = np.array([1.0 if gains is None else gains.gain(stem) for stem in samples.stems])
-    tolerance = TRACK_B_ERROR / _mean_range(stats)
+    prior = GREY_WORLD_B_ERROR / _mean_range(stats)
     measured = attenuation_from_tracks(samples.values, samples.point, samples.image,
                                        samples.covariates[:, 1], samples.covariates[:, 3:5],
                                        gains=scale[samples.image])
-    pinned = measured.pinned(tolerance)
-    fit = fit_attenuation(
-        stats, robust=fitting.robust, mapper=mapper,
-        b_known=[b if ok else np.nan for b, ok in zip(measured.b, pinned, strict=True)],
-        c_known=[c if ok else np.nan for c, ok in zip(measured.offset, pinned, strict=True)])
-    log.info("fit: attenuation b on the SfM tracks: %s (kept where the error is at most "
-             "%.3g)", measured.describe(), tolerance)
+    b_grey, c_grey = _shared_values(grey)
+    # Grey world's bias shows where it disagrees with the tracks by more than their error
+    # allows: its error is then at least that disagreement (a random-effects estimate of
+    # its bias from the one pair), so a clear disagreement does not pull b halfway back.
+    with np.errstate(invalid="ignore"):
+        shown = np.nan_to_num(np.subtract(measured.b, b_grey) ** 2
+                              - np.square(measured.error), nan=0.0)
+    prior_error = np.sqrt(np.maximum(prior ** 2, shown))
+    weights = tuple(measured.weights(float(e))[ch] for ch, e in enumerate(prior_error))
+    b_known, c_known = [np.nan] * 3, [np.nan] * 3
+    for ch, w in enumerate(weights):
+        if np.isfinite(b_grey[ch]):
+            if w > 0:
+                b_known[ch] = w * measured.b[ch] + (1.0 - w) * b_grey[ch]
+                c_known[ch] = w * measured.offset[ch] + (1.0 - w) * c_grey[ch]
+        elif w >= 0.5:  # grey world fell back: the tracks alone, where they pin b as well
+            b_known[ch], c_known[ch] = measured.b[ch], measured.offset[ch]
+    log.info("fit: attenuation b on the SfM tracks: %s, per-range grey world's %s "
+             "(+/- %s): weights of the tracks %s", measured.describe(),
+             " / ".join(f"{b:.3f}" for b in b_grey),
+             " / ".join(f"{e:.3g}" for e in prior_error),
+             " / ".join(f"{w:.2f}" for w in weights))
+    fit = grey if np.isnan(b_known).all() else fit_attenuation(
+        stats, robust=fitting.robust, mapper=mapper, b_known=b_known, c_known=c_known)
 
     def finite(values):
         return [float(v) if np.isfinite(v) else None for v in values]
@@ -428,7 +451,20 @@ def _attenuation(stats: SurveyStats, fitting: FitOptions, scheduler: Scheduler,
     return dataclasses.replace(fit, options={**fit.options, "b_tracks": {
         "b": finite(measured.b), "error": finite(measured.error),
         "c": finite(measured.offset), "observations": list(measured.observations),
-        "tolerance": tolerance}})
+        "weight": [float(w) for w in weights], "grey_world_b": finite(b_grey),
+        "grey_world_c": finite(c_grey), "grey_world_error": prior_error.tolist()}})
+
+
+def _shared_values(fit: AttenuationFit) -> tuple[np.ndarray, np.ndarray]:
+    """Per channel, the ``b`` and ``c`` a shared (``share="image"``) fit gives its fitted
+    cells (NaN where it fitted none)."""
+    b, c = np.full(3, np.nan), np.full(3, np.nan)
+    for ch in range(3):
+        fitted = fit.fitted[..., ch]
+        if fitted.any():
+            b[ch] = float(np.median(fit.b[..., ch][fitted]))
+            c[ch] = float(np.median(fit.c[..., ch][fitted]))
+    return b, c
 
 
 def _mean_range(stats: SurveyStats) -> float:
@@ -527,15 +563,16 @@ def _assumptions(stats: SurveyStats, exposure: ExposureFit | None, mode: str,
     """The paper's assumptions that this survey breaks, each with the number that shows it."""
     out = []
     tracks = (fit.options.get("b_tracks") if fit is not None else None) or {}
-    loose = [(channel, error) for channel, error, known in zip(
-        "RGB", tracks.get("error") or [], fit.options.get("b_known") or [None] * 3,
-        strict=False) if known is None] if tracks else []
+    loose = [(channel, error, prior, weight) for channel, error, prior, weight in zip(
+        "RGB", tracks.get("error") or [], tracks.get("grey_world_error") or [],
+        tracks.get("weight") or [], strict=False) if weight < 0.5]
     if loose and (mode == "auto" or MODES[mode].needs_fit):
-        errors = ", ".join(f"{channel} {'n/a' if error is None else f'+/- {error:.2g}'}"
-                           for channel, error in loose)
-        out.append(f"the SfM tracks do not pin the attenuation b ({errors}; kept at "
-                   f"+/- {tracks['tolerance']:.2g} or less): there b is per-range grey "
-                   "world's (Eq. 21), which reads colour at a biased range as attenuation")
+        errors = ", ".join(f"{channel} {'n/a' if error is None else f'+/- {error:.3g}'} "
+                           f"against +/- {prior:.3g} (weight {100 * weight:.0f}%)"
+                           for channel, error, prior, weight in loose)
+        out.append(f"the SfM tracks pin the attenuation b less well than per-range grey "
+                   f"world: {errors}; there b leans on grey world's (Eq. 21), which reads "
+                   "colour at a biased range as attenuation")
     per_pixel = int(np.median(stats.pixel_count)) if stats.pixel_count.size else 0
     if per_pixel < MIN_IMAGES_PER_PIXEL and (mode == "auto" or MODES[mode].per_pixel):
         out.append(f"only {per_pixel} images per pixel (the per-pixel statistics of Eq. 15-22 "
