@@ -7,7 +7,7 @@ For each preset (``default``, ``eq7``, ``biased``, and ``field`` when that prese
 * ``raw``: the survey's images as they are;
 * ``pixel``: per-pixel grey world (Eq. 15-17);
 * ``attenuation``: the paper's mode as ``fit_survey(mode="attenuation")`` fits it (b and c
-  measured on the SfM tracks where they pin them);
+  measured on the SfM tracks and combined with per-range grey world's by their errors);
 * ``grey-world b``: the same with b and c left to per-range grey world (Eq. 21), as before;
 * ``oracle`` (``eq7`` only, whose images follow Eq. 7 exactly): the images corrected with
   the true ``a(u, v, λ)``, ``b(λ)``, ``c(λ)`` of the truth folder (``a.tif``,
