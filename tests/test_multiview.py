@@ -248,9 +248,24 @@ def test_reflectance_image_inverts_the_model_on_a_tilted_plane(true_rig, tilted_
     holes[10, 10] = np.nan
     with_hole = reflectance_image(image.astype(np.float32), holes, rays.astype(np.float32),
                                   fit)
-    # the hole has no reflectance; its neighbours keep their (smoothed) normals
-    assert np.isnan(with_hole[10, 10]).all() and np.isfinite(with_hole[10, [9, 11]]).all()
-    np.testing.assert_allclose(with_hole[10, [9, 11]], 0.3, rtol=2e-3)
+    # the hole is filled from its neighbours (a plane's range: the same reflectance); its
+    # neighbours keep their (smoothed) normals
+    np.testing.assert_allclose(with_hole[10, 9:12], 0.3, rtol=2e-3)
+    # The mesh stops short of the image's top: the correction runs on past its edge (the
+    # range continued flat from the edge), no step there, and NaN only without any range.
+    short = ranges.astype(np.float32)
+    short[:6] = np.nan
+    cut = reflectance_image(image.astype(np.float32), short, rays.astype(np.float32), fit)
+    assert np.isfinite(cut).all()
+    np.testing.assert_allclose(cut[6:], 0.3, rtol=5e-3)
+    # the filled band's range continues the edge's (not the plane's slope): its reflectance
+    # drifts off with the distance from the edge, but no more at the edge than inside
+    np.testing.assert_allclose(cut[5].mean(axis=0), 0.3, rtol=0.1)  # next to the edge
+    steps = np.abs(np.diff(cut, axis=0)).mean(axis=(1, 2))
+    assert steps[5] <= 1.5 * steps[:5].max()  # rows 5 -> 6: the mesh's edge
+    empty = np.full_like(short, np.nan)
+    assert np.isnan(reflectance_image(image.astype(np.float32), empty,
+                                      rays.astype(np.float32), fit)).all()
 
 
 def test_normals_of_a_faceted_range_map_do_not_jump_at_the_facets():

@@ -7,6 +7,7 @@ import shutil
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 
 from seacolour.cli import app
@@ -16,6 +17,24 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "whitepoint-rov
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(not (DATA / "images").is_dir(),
                                  reason=f"real data set not found at {DATA}")]
+
+
+def _edge_step(raw: np.ndarray, corrected: np.ndarray, known: np.ndarray) -> float:
+    """How much more the corrected image's level changes along the edge of the known range
+    map than the raw image's (each relative to its own mean change): about 1 without a
+    seam there. Level, not texture: the grey images are blurred (sigma 2 px) first."""
+    edge = cv2.dilate(known, np.ones((3, 3))) != cv2.erode(known, np.ones((3, 3)))
+    edge[:2] = edge[-2:] = False
+    edge[:, :2] = edge[:, -2:] = False
+
+    def gradient(image: np.ndarray) -> np.ndarray:
+        grey = cv2.GaussianBlur(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).astype(np.float32),
+                                (0, 0), 2)
+        return np.hypot(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1))
+
+    g_raw, g_corrected = gradient(raw), gradient(corrected)
+    return float((g_corrected[edge].mean() / g_corrected.mean())
+                 / (g_raw[edge].mean() / g_raw.mean()))
 
 
 def test_whitepoint_sfm_then_run_with_defaults(tmp_path):
@@ -62,6 +81,20 @@ def test_whitepoint_sfm_then_run_with_defaults(tmp_path):
             assert used == pytest.approx(expected)
         if weight < 0.5:
             assert f"{'RGB'[ch]} +/- " in notes and "less well than per-range grey" in notes
+    # No seam along the mesh's edge (the range map stops short of most frames' borders):
+    # the correction runs on past it. With the per-pixel correction beyond it the level
+    # changed there 1.8x as much as in the raw frames (median of 20); now 0.96x.
+    from seacolour.survey import read_range
+
+    steps = []
+    for source in sorted((survey / "images").iterdir()):
+        ranges = read_range(survey / "ranges" / f"{source.stem}.tif")
+        known = (np.isfinite(ranges) & (ranges > 0)).astype(np.uint8)
+        if 0 < known.mean() < 1:
+            steps.append(_edge_step(cv2.imread(str(source)),
+                                    cv2.imread(str(tmp_path / "run" / "images" / source.name)),
+                                    known))
+    assert len(steps) >= 5 and np.median(steps) < 1.25, steps
     # JPEG in, JPEG out: same names, size and 8-bit sRGB encoding
     for source in sorted((survey / "images").iterdir()):
         out = tmp_path / "run" / "images" / source.name

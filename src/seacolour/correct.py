@@ -18,8 +18,9 @@ statistics with :func:`correction_params` (or load one with
   halo; images without any known range and pixels whose fit fell back use the per-pixel
   transform (Eq. 15);
 * ``"multiview"`` - beyond the paper: the reflectance of a physical model calibrated from
-  cross-view correspondences (:mod:`seacolour.multiview`), balanced by grey world; pixels
-  of unknown range use the per-pixel transform.
+  cross-view correspondences (:mod:`seacolour.multiview`), balanced by grey world; unknown
+  ranges are filled from their known neighbours as above, and images without any known
+  range (or without a camera) use the per-pixel transform.
 
 Every mode first divides the image by its exposure factor (``gain``), when the model has
 per-image exposures. What each mode needs and how it is applied is its entry in the mode

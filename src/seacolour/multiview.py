@@ -84,7 +84,7 @@ from numba import njit
 from seacolour.errors import SeacolourError
 from seacolour.fit import check_target
 from seacolour.geometry import ViewCuller, clean_footprint, sample_bilinear, sample_surface_points
-from seacolour.rangemap import depth_edges, refill_ranges
+from seacolour.rangemap import depth_edges, inpaint_ranges, refill_ranges
 from seacolour.sfm.model import View
 
 __all__ = [
@@ -1421,15 +1421,33 @@ def smooth_normals(ranges: np.ndarray, rays: np.ndarray, share: float = NORMAL_S
     return np.ascontiguousarray(normal)
 
 
+def _fill_normals(normals: np.ndarray, unknown: np.ndarray) -> np.ndarray:
+    """``(H, W, 3)`` normals with the ``unknown`` pixels' filled from their known neighbours
+    (each component by :func:`seacolour.rangemap.inpaint_ranges`, then renormalised): they
+    continue the surface's orientation at the mesh's edge (normals of the filled range map
+    would turn there, a step in the lighting)."""
+    out = np.empty_like(normals)
+    for k in range(3):
+        # inpaint_ranges fills positive values: a component plus 2 is in [1, 3]
+        shifted = np.where(unknown, np.nan, normals[..., k] + 2.0).astype(np.float32)
+        out[..., k] = inpaint_ranges(shifted) - 2.0
+    out /= np.maximum(np.linalg.norm(out, axis=2, keepdims=True), 1e-12)
+    return out
+
+
 def reflectance_image(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
                       fit: MultiviewFit, stem: str | None = None) -> np.ndarray:
-    """Unbalanced reflectance ``(H, W, 3)`` of an image; NaN where the range is unknown.
+    """Unbalanced reflectance ``(H, W, 3)`` of an image; NaN only where no range of the
+    image is known.
 
     Pixels at depth discontinuities (:func:`seacolour.rangemap.depth_edges`) take the range,
     normal and so the lighting of their surroundings (the range map refilled there,
     :func:`seacolour.rangemap.inpaint_ranges`): a mesh silhouette a few pixels off the
     image's would otherwise divide a near surface's pixels by a far surface's (dim) light,
-    a white halo.
+    a white halo. Unknown ranges (beyond the mesh's edge, holes in it) are filled from their
+    known neighbours likewise, as the attenuation mode does, so the correction runs on
+    across the mesh's edge: another correction there (the per-pixel one, as before) left a
+    seam along it in real frames where the mesh stops short of the image's border.
 
     Parameters
     ----------
@@ -1453,8 +1471,16 @@ def reflectance_image(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
             raise SeacolourError(f"{name} must have shape {shape}, got {got}")
     out = np.empty((h, w, 3), np.float32)
     ranges = np.ascontiguousarray(ranges, dtype=np.float32)
-    ranges = np.ascontiguousarray(refill_ranges(ranges, keep_unknown=True), dtype=np.float32)
     rays = np.ascontiguousarray(rays, dtype=np.float32)
+    # The known pixels' normals from the known ranges only (a filled range near the mesh's
+    # edge would bend them); the filled pixels' from the filled map.
+    kept = np.ascontiguousarray(refill_ranges(ranges, keep_unknown=True), dtype=np.float32)
+    normals = smooth_normals(kept, rays)
+    filled = ~np.isfinite(kept)
+    ranges = kept
+    if filled.any() and not filled.all():
+        ranges = np.ascontiguousarray(refill_ranges(kept), dtype=np.float32)
+        normals = _fill_normals(normals, filled)
     gain, ambient, up = fit.view_terms(stem)
     log_a = fit.log_illumination()
     k = len(fit.rig.positions)
@@ -1464,7 +1490,7 @@ def reflectance_image(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
     else:
         knots, profile = fit.beam_knots, fit.beam_profile
     _reflectance_kernel(np.ascontiguousarray(image, dtype=np.float32), ranges,
-                        smooth_normals(ranges, rays), rays, np.ascontiguousarray(log_a),
+                        np.ascontiguousarray(normals), rays, np.ascontiguousarray(log_a),
                         fit.attenuation, fit.backscatter, float(fit.kappa), fit.rig.positions,
                         fit.rig.axes, float(fit.rig.beam_exponent), _MIN_COS,
                         np.ascontiguousarray(power, dtype=np.float64),
@@ -1484,7 +1510,8 @@ def correct_multiview(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
     ``n = target_mean - m mean(R)`` over the survey's surface points (grey world, Eq. 13-14).
 
     ``stem``: the image's, for its own exposure gain and ambient light
-    (:func:`reflectance_image`). Returns float32, unclipped, NaN where the range is unknown.
+    (:func:`reflectance_image`). Returns float32, unclipped, NaN only where no range of the
+    image is known.
     """
     mu_y, sigma_y = check_target(target_mean, target_std)
     gain = sigma_y / fit.reflectance_std
