@@ -10,6 +10,7 @@ import pytest
 
 from seacolour.model import load_model
 from seacolour.pipeline import correct_survey, fit_survey
+from seacolour.stages import fit as fit_stage
 from seacolour.survey import discover_survey, read_image, read_range, write_range
 
 
@@ -70,3 +71,23 @@ def test_attenuation_is_measured_on_the_tracks_where_they_pin_it(sim_survey_eq7,
     b_tracks, b_grey = tracked.b.reshape(-1, 3)[0], np.array(record["grey_world_b"])
     assert np.abs(b_tracks / truth - 1).max() < 0.2
     assert np.abs(b_tracks - truth).sum() < 0.5 * np.abs(b_grey - truth).sum()
+
+
+def test_channels_the_tracks_pin_loosely_are_named_with_both_errors():
+    """A channel where the tracks weigh less than half is named with both errors; one where
+    grey world fell back as well is named as pinned by neither; well-pinned ones are not."""
+    from types import SimpleNamespace
+
+    from seacolour.stats import SurveyStats
+
+    stats = SurveyStats.empty(4, 5, [1.0, 2.0, 3.0])
+    tracks = {"b": [0.4, 0.2, 0.1], "error": [0.001, 0.03, 0.04], "weight": [0.99, 0.1, 0.05],
+              "grey_world_b": [0.3, 0.25, None], "grey_world_error": [0.1, 0.01, 0.01]}
+    fit = SimpleNamespace(options={"b_tracks": tracks})
+    notes = " ".join(fit_stage._assumptions(stats, None, "attenuation", fit))
+    assert ("pin the attenuation b less well than per-range grey world: G +/- 0.03 against "
+            "+/- 0.01 (weight 10%); there b leans") in notes
+    assert "neither the SfM tracks nor per-range grey world pin the attenuation b of B " \
+           "(tracks +/- 0.04)" in notes
+    assert "R +/-" not in notes
+    assert "attenuation b" not in " ".join(fit_stage._assumptions(stats, None, "pixel", fit))

@@ -71,7 +71,8 @@ def test_whitepoint_sfm_then_run_with_defaults(tmp_path):
     assert "+/-" in notes and "fits sunlight only" in notes
     assert "auto-exposure?" not in notes
     # the paper's b: the tracks' and grey world's, combined by their errors (which the model
-    # records); a channel where the tracks weigh less than half is named in the notes
+    # records); a channel where the tracks weigh less than half is named in the notes, and
+    # so is one that neither pins
     tracks = model.fit.options["b_tracks"]
     for ch, (weight, used) in enumerate(zip(tracks["weight"], model.fit.options.get(
             "b_known") or [None] * 3, strict=True)):
@@ -79,8 +80,10 @@ def test_whitepoint_sfm_then_run_with_defaults(tmp_path):
         if used is not None and tracks["grey_world_b"][ch] is not None:
             expected = weight * tracks["b"][ch] + (1 - weight) * tracks["grey_world_b"][ch]
             assert used == pytest.approx(expected)
-        if weight < 0.5:
+        if weight < 0.5 and tracks["grey_world_b"][ch] is not None:
             assert f"{'RGB'[ch]} +/- " in notes and "less well than per-range grey" in notes
+        elif weight < 0.5:  # grey world fell back too
+            assert f"{'RGB'[ch]} (tracks " in notes and "neither the SfM tracks" in notes
     # No seam along the mesh's edge (the range map stops short of most frames' borders):
     # the correction runs on past it. With the per-pixel correction beyond it the level
     # changed there 1.8x as much as in the raw frames (median of 20); now 0.96x.

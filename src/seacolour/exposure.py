@@ -421,8 +421,8 @@ class TrackAttenuation:
 
     def describe(self) -> str:
         """``b`` per channel with its error, as ``fit`` and ``inspect`` print it."""
-        return " / ".join(f"{b:.3f} +/- {e:.3f}" for b, e in zip(self.b, self.error,
-                                                                  strict=True))
+        return " / ".join(f"{b:.3f} +/- {e:.3f}" if np.isfinite(b) else "n/a"
+                          for b, e in zip(self.b, self.error, strict=True))
 
 
 def _frame_basis(xy: np.ndarray, grid: tuple[int, int]) -> np.ndarray:

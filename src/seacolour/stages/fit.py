@@ -439,7 +439,7 @@ def _attenuation(stats: SurveyStats, fitting: FitOptions, scheduler: Scheduler,
             b_known[ch], c_known[ch] = measured.b[ch], measured.offset[ch]
     log.info("fit: attenuation b on the SfM tracks: %s, per-range grey world's %s "
              "(+/- %s): weights of the tracks %s", measured.describe(),
-             " / ".join(f"{b:.3f}" for b in b_grey),
+             " / ".join(f"{b:.3f}" if np.isfinite(b) else "n/a (fell back)" for b in b_grey),
              " / ".join(f"{e:.3g}" for e in prior_error),
              " / ".join(f"{w:.2f}" for w in weights))
     fit = grey if np.isnan(b_known).all() else fit_attenuation(
@@ -563,16 +563,24 @@ def _assumptions(stats: SurveyStats, exposure: ExposureFit | None, mode: str,
     """The paper's assumptions that this survey breaks, each with the number that shows it."""
     out = []
     tracks = (fit.options.get("b_tracks") if fit is not None else None) or {}
-    loose = [(channel, error, prior, weight) for channel, error, prior, weight in zip(
-        "RGB", tracks.get("error") or [], tracks.get("grey_world_error") or [],
-        tracks.get("weight") or [], strict=False) if weight < 0.5]
-    if loose and (mode == "auto" or MODES[mode].needs_fit):
-        errors = ", ".join(f"{channel} {'n/a' if error is None else f'+/- {error:.3g}'} "
-                           f"against +/- {prior:.3g} (weight {100 * weight:.0f}%)"
-                           for channel, error, prior, weight in loose)
-        out.append(f"the SfM tracks pin the attenuation b less well than per-range grey "
-                   f"world: {errors}; there b leans on grey world's (Eq. 21), which reads "
-                   "colour at a biased range as attenuation")
+    loose, neither = [], []
+    for channel, error, prior, weight, grey_b in zip(
+            "RGB", tracks.get("error") or [], tracks.get("grey_world_error") or [],
+            tracks.get("weight") or [], tracks.get("grey_world_b") or [], strict=False):
+        shown = "n/a" if error is None else f"+/- {error:.3g}"
+        if weight < 0.5 and grey_b is not None:
+            loose.append(f"{channel} {shown} against +/- {prior:.3g} (weight "
+                         f"{100 * weight:.0f}%)")
+        elif weight < 0.5:
+            neither.append(f"{channel} (tracks {shown})")
+    if (loose or neither) and (mode == "auto" or MODES[mode].needs_fit):
+        if loose:
+            out.append(f"the SfM tracks pin the attenuation b less well than per-range grey "
+                       f"world: {', '.join(loose)}; there b leans on grey world's (Eq. 21), "
+                       "which reads colour at a biased range as attenuation")
+        if neither:
+            out.append(f"neither the SfM tracks nor per-range grey world pin the attenuation "
+                       f"b of {', '.join(neither)}: that channel falls back (Eq. 15)")
     per_pixel = int(np.median(stats.pixel_count)) if stats.pixel_count.size else 0
     if per_pixel < MIN_IMAGES_PER_PIXEL and (mode == "auto" or MODES[mode].per_pixel):
         out.append(f"only {per_pixel} images per pixel (the per-pixel statistics of Eq. 15-22 "
