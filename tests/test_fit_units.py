@@ -91,3 +91,31 @@ def test_channels_the_tracks_pin_loosely_are_named_with_both_errors():
            "(tracks +/- 0.04)" in notes
     assert "R +/-" not in notes
     assert "attenuation b" not in " ".join(fit_stage._assumptions(stats, None, "pixel", fit))
+
+
+def test_the_tracks_samples_ride_along_the_statistics_pass(sim_survey_eq7, tmp_path,
+                                                           monkeypatch):
+    """Exposure not fitted on the tracks (here: off; or from EXIF): the attenuation's track
+    samples come from the statistics pass, no read of their own, with the same result as
+    that read gives."""
+    survey = sim_survey_eq7.survey
+    exposure = fit_stage._exposure
+
+    def read_first(found, tracks, samples, source):  # the tracks read, as for the exposure
+        samples()
+        return exposure(found, tracks, samples, source)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(fit_stage, "_exposure", read_first)
+        read = load_model(fit_survey(survey, mode="attenuation", exposure="off",
+                                     out=tmp_path / "read.npz")).fit.options["b_tracks"]
+
+    def no_read(*args, **kwargs):
+        raise AssertionError("the tracks' samples were read in a pass of their own")
+
+    monkeypatch.setattr(fit_stage, "_track_samples", no_read)
+    ridden = load_model(fit_survey(survey, mode="attenuation", exposure="off",
+                                   out=tmp_path / "ridden.npz")).fit.options["b_tracks"]
+    assert ridden["observations"] == read["observations"]
+    assert ridden["b"] == pytest.approx(read["b"], rel=1e-6)
+    assert ridden["weight"] == pytest.approx(read["weight"], rel=1e-6)

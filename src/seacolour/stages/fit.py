@@ -2,8 +2,8 @@
 
 :func:`fit_survey` checks its arguments, discovers the survey, locks the model's folder and
 then: the per-image exposures (EXIF or SfM tracks), one statistics pass
-(:mod:`seacolour.stages.statistics`, with the multiview observer riding along), the fits of
-the modes asked for, and for ``auto`` the choice among them
+(:mod:`seacolour.stages.statistics`, with the multiview observer and the tracks' sampler
+riding along), the fits of the modes asked for, and for ``auto`` the choice among them
 (:mod:`seacolour.stages.select`); the model file is written last.
 """
 
@@ -222,12 +222,29 @@ def _fit_locked(found: Survey, path: Path, mode: str, fitting: FitOptions,
     summary = read_ranges_summary(found.root)
     items = _without_suspect_ranges(sample_items(found.items, sample, seed), summary)
     wants_mv = any(MODES[m].needs_geometry for m in _fitted_for(mode, not_applicable))
-    observer = _surface_observer(found, seed) if wants_mv else None
+    wants_fit = any(MODES[m].needs_fit or MODES[m].needs_ranges
+                    for m in _fitted_for(mode, not_applicable))
+    surface = _surface_observer(found, seed) if wants_mv else None
+    # Not read for the exposure (it came from EXIF): the attenuation's track samples ride
+    # along the statistics pass instead of a read of their own.
+    riding = (_TrackObserver(tracks, {item.stem: item.image.name for item in items}, size)
+              if wants_fit and tracks is not None and not samples.cache_info().currsize
+              else None)
+    observer = (surface if riding is None else riding if surface is None
+                else _Observers(surface, riding))
     rig = _rig(fitting.rig)
     gathered = survey_stats(items, bins=bins, grid=grid, options=options, scheduler=scheduler,
                             strict=strict, observer=observer, exposure=gains,
                             progress=progress, reject_outliers=bool(fitting.reject_outliers))
     _warn_skipped(gathered.skipped, "fit")
+    if riding is not None:
+        seen = gathered.observations
+        gathered = dataclasses.replace(gathered, observations=[
+            pair[0] for pair in seen] if surface is not None else [])
+        ridden = [pair[1] for pair in seen] if surface is not None else seen
+        ridden_samples = _gather_track_samples([item.stem for item in items], ridden, tracks,
+                                               normalised=True)
+        samples = functools.cache(lambda: ridden_samples)
     stats = gathered.stats
     _check_spread(stats, found)
     if mode != "auto" and MODES[mode].needs_ranges and not stats.bin_count.any():
@@ -242,9 +259,9 @@ def _fit_locked(found: Survey, path: Path, mode: str, fitting: FitOptions,
            if any(MODES[m].needs_fit or MODES[m].needs_ranges
                   for m in _fitted_for(mode, not_applicable))
            else None)
-    multiview = (_calibrate_multiview(found, mode, observer, gathered, rig, lighting, gains,
+    multiview = (_calibrate_multiview(found, mode, surface, gathered, rig, lighting, gains,
                                       not_applicable)
-                 if observer is not None else None)
+                 if surface is not None else None)
     description = _survey_description(found, gathered, summary, gains, mode, sample, seed,
                                       fit)
     for warning in description["assumptions"]:
@@ -357,13 +374,14 @@ def _survey_tracks(found: Survey, seed: int, needed: bool) -> Tracks | None:
 class TrackSamples:
     """Raw box samples of the fit part of the SfM tracks (the held-out part stays unseen):
     per observation, its value, point, image (an index of ``stems``) and covariates (log
-    range, range, then a quadratic over the frame: :func:`_track_sample_job`)."""
+    range, range, then a quadratic over the frame: :func:`_track_sample`)."""
 
     stems: list[str]
     values: np.ndarray
     point: np.ndarray
     image: np.ndarray
     covariates: np.ndarray
+    normalised: bool = False  # the values divided by each image's exposure already
 
 
 def _track_samples(found: Survey, tracks: Tracks, options: ImageOptions | None,
@@ -377,18 +395,56 @@ def _track_samples(found: Survey, tracks: Tracks, options: ImageOptions | None,
     jobs = [[items[i] for i in job] for job in job_chunks(len(items), least=4)]
     parts = scheduler.map(_track_sample_job, jobs, shared=(tracks, options, size, strict),
                           progress=None)
+    return _gather_track_samples([item.stem for item in items],
+                                 [one for part in parts for one in part], tracks)
+
+
+def _gather_track_samples(stems: list[str], parts: Sequence[tuple | None], tracks: Tracks,
+                          normalised: bool = False) -> TrackSamples | None:
+    """:class:`TrackSamples` of the per-image samples ``(stem, obs, values, covariates)``
+    (None entries: images without tracks), each stem an entry of ``stems``."""
     values, point, image, extra = [], [], [], []
-    stems = [item.stem for item in items]
+    index = {stem: k for k, stem in enumerate(stems)}
     for part in parts:
-        for stem, obs, sampled, covariates in part:
-            values.append(sampled)
-            point.append(tracks.point[obs])
-            image.append(np.full(len(obs), stems.index(stem), np.int64))
-            extra.append(covariates)
+        if part is None:
+            continue
+        stem, obs, sampled, covariates = part
+        values.append(sampled)
+        point.append(tracks.point[obs])
+        image.append(np.full(len(obs), index[stem], np.int64))
+        extra.append(covariates)
     if not values:
         return None
     return TrackSamples(stems, np.concatenate(values), np.concatenate(point),
-                        np.concatenate(image), np.concatenate(extra))
+                        np.concatenate(image), np.concatenate(extra), normalised)
+
+
+@dataclasses.dataclass(frozen=True)
+class _TrackObserver:
+    """The tracks' samples of each image the statistics pass reads (divided by the image's
+    exposure there already): the attenuation measured on the tracks then needs no read of
+    its own when the exposure came from EXIF (else the exposure fit has read them)."""
+
+    tracks: Tracks
+    names: dict[str, str]  # stem -> the image's file name, as the SfM model names it
+    size: tuple[int, int]
+
+    def __call__(self, stem: str, image: np.ndarray, ranges: np.ndarray | None):
+        name = self.names.get(stem)
+        if name is None or name not in self.tracks.names:
+            return None
+        return _track_sample(stem, name, image, ranges, self.tracks, self.size)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Observers:
+    """Two observers of one statistics pass; each image's results as a pair."""
+
+    surface: Callable
+    tracks: Callable
+
+    def __call__(self, stem: str, image: np.ndarray, ranges: np.ndarray | None) -> tuple:
+        return self.surface(stem, image, ranges), self.tracks(stem, image, ranges)
 
 
 #: The error assumed of per-range grey world's ``b`` (Eq. 21), times the survey's mean range
@@ -415,7 +471,8 @@ def _attenuation(stats: SurveyStats, fitting: FitOptions, scheduler: Scheduler,
     grey = fit_attenuation(stats, robust=fitting.robust, mapper=mapper)
     if samples is None or not np.isfinite(samples.covariates[:, 1]).any():
         return grey
-    scale = np.array([1.0 if gains is None else gains.gain(stem) for stem in samples.stems])
+    scale = np.array([1.0 if gains is None or samples.normalised else gains.gain(stem)
+                      for stem in samples.stems])
     prior = GREY_WORLD_B_ERROR / _mean_range(stats)
     measured = attenuation_from_tracks(samples.values, samples.point, samples.image,
                                        samples.covariates[:, 1], samples.covariates[:, 3:5],
@@ -521,30 +578,36 @@ def _recorded_exposure(path: Path) -> float | None:
 def _track_sample_job(items: Sequence[SurveyItem], tracks: Tracks,
                       options: ImageOptions | None, size: tuple[int, int], strict: bool
                       ) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
-    """Raw box samples at the fit part of the tracks (the held-out part stays unseen), with
-    what else sets their brightness: log range, range, a quadratic over the frame."""
+    """:func:`_track_sample` of each readable image of ``items``."""
     out = []
     for item in items:
         loaded = _load(item, options, size, strict)
-        if isinstance(loaded, str):
-            continue
-        image, ranges = loaded
-        obs = tracks.in_image(item.image.name, "fit")
-        uv = tracks.uv[obs]
-        values, inside = sample_box(image, uv)
-        if ranges is None:
-            d = np.full(len(obs), np.nan)
-        else:
-            d = sample_box(ranges[..., None], uv)[0][:, 0]
-        centre = np.array([size[1], size[0]]) / 2.0
-        x, y = ((uv - centre) / centre.max()).T
-        # log range, range, radial vignetting; then the rest of a quadratic over the frame,
-        # for the fit that leaves the lighting to the lighting (fit_exposure's lighting_terms)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            covariates = np.column_stack([np.log(d), d, x * x + y * y, x, y, x * y,
-                                          x * x - y * y])
-        out.append((item.stem, obs[inside], values[inside], covariates[inside]))
+        if not isinstance(loaded, str):
+            out.append(_track_sample(item.stem, item.image.name, *loaded, tracks, size))
     return out
+
+
+def _track_sample(stem: str, name: str, image: np.ndarray, ranges: np.ndarray | None,
+                  tracks: Tracks, size: tuple[int, int]
+                  ) -> tuple[str, np.ndarray, np.ndarray, np.ndarray]:
+    """Box samples of one image at the fit part of its tracks (the held-out part stays
+    unseen), with what else sets their brightness: log range, range, a quadratic over the
+    frame."""
+    obs = tracks.in_image(name, "fit")
+    uv = tracks.uv[obs]
+    values, inside = sample_box(image, uv)
+    if ranges is None:
+        d = np.full(len(obs), np.nan)
+    else:
+        d = sample_box(ranges[..., None], uv)[0][:, 0]
+    centre = np.array([size[1], size[0]]) / 2.0
+    x, y = ((uv - centre) / centre.max()).T
+    # log range, range, radial vignetting; then the rest of a quadratic over the frame,
+    # for the fit that leaves the lighting to the lighting (fit_exposure's lighting_terms)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        covariates = np.column_stack([np.log(d), d, x * x + y * y, x, y, x * y,
+                                      x * x - y * y])
+    return stem, obs[inside], values[inside], covariates[inside]
 
 
 def _not_applicable(found: Survey, has_ranges: bool, tracks: Tracks | None) -> dict[str, str]:
