@@ -398,25 +398,28 @@ class TrackAttenuation:
     offset: tuple[float, float, float]
     observations: tuple[int, int, int]
 
-    def weights(self, prior_error: float) -> tuple[float, float, float]:
+    def weights(self, prior_error: float | Sequence[float]) -> tuple[float, float, float]:
         """Per channel, the share of the tracks' ``b`` in an inverse-variance combination
-        with another estimate whose error is ``prior_error``: ``prior_error**2 /
-        (prior_error**2 + error**2)``; 0 where ``b`` is not finite or is below 0 by more
-        than 2 errors (no attenuation is negative).
+        with another estimate whose error is ``prior_error`` (one, or one per channel):
+        ``prior_error**2 / (prior_error**2 + error**2)``; 0 where ``b`` is not finite or is
+        below 0 by more than 2 errors (no attenuation is negative).
 
         Examples
         --------
         >>> fit = TrackAttenuation((0.4, 0.3, -0.1), (0.01, 0.03, 0.01), (0, 0, 0), (9, 9, 9))
         >>> [round(w, 2) for w in fit.weights(0.01)]
         [0.5, 0.1, 0.0]
+        >>> [round(w, 2) for w in fit.weights([0.01, 0.09, 0.01])]
+        [0.5, 0.9, 0.0]
         """
-        if not prior_error >= 0:
+        priors = np.broadcast_to(np.asarray(prior_error, dtype=np.float64), (3,))
+        if not (priors >= 0).all():
             raise SeacolourError(f"prior_error must be >= 0, got {prior_error!r}")
         out = []
-        for b, e in zip(self.b, self.error, strict=True):
+        for b, e, prior in zip(self.b, self.error, priors, strict=True):
             usable = bool(np.isfinite(b) and np.isfinite(e) and b >= -2.0 * e)
-            total = prior_error ** 2 + e ** 2 if usable else 0.0
-            out.append(prior_error ** 2 / total if usable and total > 0 else 0.0)
+            total = prior ** 2 + e ** 2 if usable else 0.0
+            out.append(float(prior ** 2 / total) if usable and total > 0 else 0.0)
         return tuple(out)
 
     def describe(self) -> str:
@@ -585,11 +588,12 @@ def _track_channel(y: np.ndarray, shared: np.ndarray, p_col: np.ndarray, i_col: 
     if not (fit_c and c_max > 0):
         found = fitted(c)
         return None if found is None else (-found[0], found[1], c)
-    if fitted(0.0) is None:  # degenerate columns at every c: nothing to profile
+    at_zero = objective(0.0)
+    if not math.isfinite(at_zero):  # degenerate columns at every c: nothing to profile
         return None
     best = minimize_scalar(objective, bounds=(0.0, c_max), method="bounded",
                            options={"xatol": 1e-3 * c_max})
-    c = float(best.x) if best.fun <= objective(0.0) else 0.0
+    c = float(best.x) if best.fun <= at_zero else 0.0
     # The error of b includes that of c: Gauss-Newton's column for c, d log(y - c) / dc,
     # joins the columns b is partialled on (weakly pinned c, in blue where b is small,
     # would otherwise leave b's error far too small).

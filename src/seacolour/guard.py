@@ -28,7 +28,7 @@ from pathlib import Path
 from seacolour.errors import SeacolourError
 from seacolour.layout import IMAGES_DIR, LOCK_NAME, MESH_NAMES, RANGES_DIR, SFM_DIR
 from seacolour.survey.contract import Survey
-from seacolour.survey.io import WriteError
+from seacolour.survey.io import WriteError, missing_folders, remove_empty_folders
 
 __all__ = ["LOCK_NAME", "FolderBusyError", "OutputPathError", "check_not_in_use", "check_output",
            "check_output_folder", "check_outputs", "output_lock", "survey_inputs"]
@@ -275,8 +275,9 @@ def output_lock(folder: str | os.PathLike, job: str) -> Iterator[Path]:
                 with _HELD_LOCK:
                     _HELD[key] = (me, _HELD[key][1] - 1)
         return
-    # the folders the lock makes (the output folder and missing parents), deepest first
-    created = [p for p in (folder, *folder.parents) if not p.exists()]
+    # the folders the lock makes (the output folder and missing parents): removed again when
+    # the job wrote nothing
+    created = missing_folders(folder)
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -285,7 +286,7 @@ def output_lock(folder: str | os.PathLike, job: str) -> Iterator[Path]:
     try:
         fd = _acquire(lock, folder, fcntl)
     except OSError:
-        _remove_empty(created)
+        remove_empty_folders(created)
         raise
     with _HELD_LOCK:
         _HELD[key] = (me, 1)
@@ -306,16 +307,7 @@ def output_lock(folder: str | os.PathLike, job: str) -> Iterator[Path]:
             lock.unlink(missing_ok=True)
         finally:
             os.close(fd)
-        _remove_empty(created)
-
-
-def _remove_empty(folders: list[Path]) -> None:
-    """Remove the folders (deepest first) that are still empty: the job wrote nothing."""
-    for made in folders:
-        try:
-            made.rmdir()
-        except OSError:
-            break
+        remove_empty_folders(created)
 
 
 def _acquire(lock: Path, folder: Path, fcntl) -> int:

@@ -1473,13 +1473,13 @@ def reflectance_image(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
     ranges = np.ascontiguousarray(ranges, dtype=np.float32)
     rays = np.ascontiguousarray(rays, dtype=np.float32)
     # The known pixels' normals from the known ranges only (a filled range near the mesh's
-    # edge would bend them); the filled pixels' from the filled map.
-    kept = np.ascontiguousarray(refill_ranges(ranges, keep_unknown=True), dtype=np.float32)
-    normals = smooth_normals(kept, rays)
-    filled = ~np.isfinite(kept)
-    ranges = kept
+    # edge would bend them); the unknown pixels' range and normal filled from their
+    # neighbours'.
+    ranges = np.ascontiguousarray(refill_ranges(ranges, keep_unknown=True), dtype=np.float32)
+    normals = smooth_normals(ranges, rays)
+    filled = ~np.isfinite(ranges)
     if filled.any() and not filled.all():
-        ranges = np.ascontiguousarray(refill_ranges(kept), dtype=np.float32)
+        ranges = np.ascontiguousarray(inpaint_ranges(ranges), dtype=np.float32)
         normals = _fill_normals(normals, filled)
     gain, ambient, up = fit.view_terms(stem)
     log_a = fit.log_illumination()

@@ -485,7 +485,7 @@ def _attenuation(stats: SurveyStats, fitting: FitOptions, scheduler: Scheduler,
         shown = np.nan_to_num(np.subtract(measured.b, b_grey) ** 2
                               - np.square(measured.error), nan=0.0)
     prior_error = np.sqrt(np.maximum(prior ** 2, shown))
-    weights = tuple(measured.weights(float(e))[ch] for ch, e in enumerate(prior_error))
+    weights = measured.weights(prior_error)
     b_known, c_known = [np.nan] * 3, [np.nan] * 3
     for ch, w in enumerate(weights):
         if np.isfinite(b_grey[ch]):

@@ -593,9 +593,9 @@ def _atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
     partial ``path``; an ``OSError`` is raised again as :class:`WriteError` naming ``path``
     ("No space left on device" alone does not say where).
     """
-    # the folders made here (missing parents), deepest first: removed again if the write
-    # fails, so that a failed write leaves nothing
-    created = [p for p in (path.parent, *path.parent.parents) if not p.exists()]
+    # the folders made here (missing parents): removed again if the write fails, so that a
+    # failed write leaves nothing
+    created = missing_folders(path.parent)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except (FileExistsError, NotADirectoryError):
@@ -613,7 +613,7 @@ def _atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
         fd, tmp_name = tempfile.mkstemp(prefix=f"{TEMP_PREFIX}{path.stem}.",
                                         suffix=path.suffix, dir=path.parent)
     except OSError as exc:
-        _remove_empty(created)
+        remove_empty_folders(created)
         raise WriteError(exc.errno, f"{path}: cannot write ({exc.strerror or exc})") from None
     os.close(fd)
     tmp = Path(tmp_name)
@@ -623,19 +623,31 @@ def _atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
         os.replace(tmp, path)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
-        _remove_empty(created)
+        remove_empty_folders(created)
         if isinstance(exc, WriteError):
             raise
         raise WriteError(exc.errno, f"{path}: cannot write ({exc.strerror or exc})") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
-        _remove_empty(created)
+        remove_empty_folders(created)
         raise
     return path
 
 
-def _remove_empty(folders: list[Path]) -> None:
-    """Remove the folders (deepest first) that are still empty."""
+def missing_folders(folder: Path) -> list[Path]:
+    """``folder`` and its parents that do not exist yet, deepest first (what a
+    ``mkdir(parents=True)`` of it makes)."""
+    out = []
+    for candidate in (folder, *folder.parents):
+        if candidate.exists():
+            break
+        out.append(candidate)
+    return out
+
+
+def remove_empty_folders(folders: list[Path]) -> None:
+    """Remove the folders (deepest first, as :func:`missing_folders` lists them) that are
+    still empty; stop at the first that is not."""
     for folder in folders:
         try:
             folder.rmdir()
