@@ -214,7 +214,9 @@ def test_a_given_rig_through_the_cli_and_what_inspect_and_plots_show(sim_survey,
     assert shown.exit_code == 0, shown.output
     for text in ("multiview: water attenuation b R", "1/m", "strobes (given, camera frame)",
                  "(+0.400, +0.000, +0.000)", "residual disagreement across views",
-                 "  lighting: ", "(auto: ", "strobe power (relative to the first)"):
+                 "  lighting: ", "(auto: ", "strobe power (relative to the first)",
+                 "  normals: smoothed over ", "of the image's side, where the views agree "
+                 "best (disagreement "):
         assert text in shown.output
     bad = runner.invoke(app, ["-q", "fit", str(sim_survey.survey), "--mode", "multiview",
                               "--lighting", "moon", "--out", str(tmp_path / "x.npz")])

@@ -1075,6 +1075,8 @@ def inspect(
         lines.append(f"  lighting: {lighting}"
                      + (f" ({mv['notes']['lighting']})" if (mv.get("notes") or {}).get(
                          "lighting") else ""))
+        lines.append("  normals: " + ((mv.get("notes") or {}).get("normals") or (
+            f"smoothed over {mv.get('normal_smoothing', 0.01):.0%} of the image's side")))
         if lighting != "sun":
             beam = mv.get("beam_profile")
             shape = (f"beam cos^{mv['rig']['beam_exponent']:g}" if beam is None else

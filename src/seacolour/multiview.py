@@ -92,6 +92,8 @@ __all__ = [
     "BEAM_KNOTS",
     "LIGHTINGS",
     "NEGLIGIBLE_SHARE",
+    "NORMAL_SCALES",
+    "NORMAL_SMOOTHING",
     "MultiviewFit",
     "Observations",
     "Rig",
@@ -100,6 +102,7 @@ __all__ = [
     "fit_multiview",
     "read_rig",
     "reflectance_image",
+    "smooth_normals",
 ]
 
 DEFAULT_GRID = (12, 9)  # illumination nodes across x (u) and y (v)
@@ -109,6 +112,22 @@ _MIN_VIEW_COS = 0.2  # observations seen this obliquely (> 78 deg) are left out 
 _HUBER = 1.345
 _TUKEY = 4.685
 _SEARCH_POINTS = 6000  # points used while searching backscatter and rig offsets
+
+NORMAL_SMOOTHING = 0.01
+"""Gaussian smoothing of the surface's tangents before the normals are taken, as a share of
+the image's longer side: a mesh's triangles are larger than a pixel, and normals taken
+pixel by pixel from its ray-cast range map jump at every edge, so dividing out the
+Lambertian term printed the triangles into the image as bright and dark facets. The least
+smoothing :func:`fit_multiview` chooses (:data:`NORMAL_SCALES`), and that of models saved
+before it chose."""
+
+NORMAL_SCALES = (NORMAL_SMOOTHING, 0.02, 0.04, 0.08)
+"""The normal smoothings (shares of the image's longer side) :func:`fit_multiview` chooses
+from: the one whose normals make the views agree best on the search points. A mesh is only
+as good as its reconstruction: noisy (a few cm of height noise over a few dm) its normals
+tilt by tens of degrees and the Lambertian term adds that noise to every correction, while a
+sharp mesh's boulders lose their shading when smoothed. Which applies is measured on the
+correspondences, not assumed."""
 
 BEAM_KNOTS = np.arange(0.0, 81.0, 10.0)
 """Angles off a strobe's axis (degrees) at which the log beam profile is a free value
@@ -361,6 +380,9 @@ class Observations:
     up : numpy.ndarray, optional
         ``(M, 3)`` the ambient light's "up" in the view's camera frame (default: against
         the optical axis, ``(0, 0, -1)``).
+    smoothed : numpy.ndarray, optional
+        ``(M, K, 3)`` the normal smoothed by each of :data:`NORMAL_SCALES` (``nc`` is the
+        first), for :func:`fit_multiview` to choose from; None: ``nc`` only.
     """
 
     point: np.ndarray
@@ -370,6 +392,7 @@ class Observations:
     intensity: np.ndarray
     view: np.ndarray | None = None
     up: np.ndarray | None = None
+    smoothed: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         m = len(self.point)
@@ -377,6 +400,9 @@ class Observations:
             self.view = np.zeros(m, np.int64)
         if self.up is None:
             self.up = np.tile(_DEFAULT_UP, (m, 1))
+        if self.smoothed is not None and np.shape(self.smoothed) != (m, len(NORMAL_SCALES), 3):
+            raise SeacolourError(f"smoothed must have shape ({m}, {len(NORMAL_SCALES)}, 3), "
+                                 f"got {np.shape(self.smoothed)}")
 
     @classmethod
     def empty(cls) -> Observations:
@@ -388,12 +414,23 @@ class Observations:
 
     @classmethod
     def concat(cls, parts: Sequence[Observations]) -> Observations:
+        """One set of all the parts' rows; ``smoothed`` only where every part has it."""
         parts = [p for p in parts if len(p)] or [cls.empty()]
-        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in _FIELDS))
+        smoothed = None if any(p.smoothed is None for p in parts) else np.concatenate(
+            [p.smoothed for p in parts])
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in _FIELDS),
+                   smoothed=smoothed)
 
     def take(self, rows: np.ndarray) -> Observations:
         """The observations selected by ``rows`` (a mask or indices)."""
-        return Observations(*(getattr(self, f)[rows] for f in _FIELDS))
+        return Observations(*(getattr(self, f)[rows] for f in _FIELDS),
+                            smoothed=None if self.smoothed is None else self.smoothed[rows])
+
+    def with_normals(self, scale: int) -> Observations:
+        """The same observations with the normals of :data:`NORMAL_SCALES` ``[scale]``."""
+        if self.smoothed is None:
+            raise SeacolourError("these observations carry no smoothed normals")
+        return replace(self, nc=np.ascontiguousarray(self.smoothed[:, scale]))
 
 
 _FIELDS = ("point", "uv", "xc", "nc", "intensity", "view", "up")
@@ -451,16 +488,20 @@ class SurfaceObserver:
         xc = x @ view.rotation.T + view.translation
         nc = self.normals[index] @ view.rotation.T
         nc[np.einsum("ij,ij->i", nc, xc) > 0] *= -1.0  # face the camera
+        smoothed = np.repeat(nc[:, None, :], len(NORMAL_SCALES), axis=1)
         if (view.camera.height, view.camera.width) == ranges.shape:
-            rendered = smooth_normals(refill_ranges(ranges, edges=edges, keep_unknown=True),
-                                      view.camera.pixel_rays().astype(np.float32))[row, col]
-            known = np.isfinite(rendered).all(axis=1)
-            nc[known] = rendered[known]
+            refilled = refill_ranges(ranges, edges=edges, keep_unknown=True)
+            rays = view.camera.pixel_rays().astype(np.float32)
+            for k, share in enumerate(NORMAL_SCALES):
+                rendered = smooth_normals(refilled, rays, share)[row, col]
+                known = np.isfinite(rendered).all(axis=1)
+                smoothed[known, k] = rendered[known]
         number = self.stems.index(stem) if stem in self.stems else 0
         up = np.tile(view.rotation @ self.up, (len(index), 1))
-        return Observations(index.astype(np.int64), uv, xc, nc,
+        return Observations(index.astype(np.int64), uv, xc,
+                            np.ascontiguousarray(smoothed[:, 0]),
                             sample_bilinear(image, uv).astype(np.float32),
-                            np.full(len(index), number, np.int64), up)
+                            np.full(len(index), number, np.int64), up, smoothed)
 
 
 def survey_up(views: Sequence[View]) -> np.ndarray:
@@ -525,6 +566,9 @@ class MultiviewFit:
         ``(V, 3)`` the ambient light's "up" in each view's camera frame.
     notes : dict
         Why the lighting is what it is (``lighting="auto"``) and other fit decisions.
+    normal_smoothing : float
+        The normals' smoothing, share of the image's longer side (:func:`smooth_normals`):
+        the fit's choice (:data:`NORMAL_SCALES`), which the correction uses too.
     """
 
     height: int
@@ -549,6 +593,7 @@ class MultiviewFit:
     ambient: np.ndarray | None = None
     view_up: np.ndarray | None = None
     notes: dict = field(default_factory=dict)
+    normal_smoothing: float = NORMAL_SMOOTHING
 
     def __post_init__(self) -> None:
         for name in ("attenuation", "backscatter", "reflectance_mean", "reflectance_std",
@@ -601,6 +646,11 @@ class MultiviewFit:
             object.__setattr__(self, "beam_profile", profile)
         if not isinstance(self.notes, dict):
             raise SeacolourError(f"notes must be a dict, got {type(self.notes).__name__}")
+        share = self.normal_smoothing
+        if isinstance(share, bool) or not isinstance(share, (int, float)) \
+                or not 0 <= share <= 0.5:
+            raise SeacolourError(f"normal_smoothing must be a number in [0, 0.5], got {share!r}")
+        object.__setattr__(self, "normal_smoothing", float(share))
 
     @property
     def has_strobes(self) -> bool:
@@ -657,7 +707,8 @@ class MultiviewFit:
                   "beam_knots": None if self.beam_knots is None else self.beam_knots.tolist(),
                   "beam_profile": None if self.beam_profile is None
                   else self.beam_profile.tolist(),
-                  "views": list(self.views), "notes": self.notes}
+                  "views": list(self.views), "notes": self.notes,
+                  "normal_smoothing": self.normal_smoothing}
         arrays = {"illumination": self.illumination}
         for name in ("view_gain", "ambient", "view_up"):
             value = getattr(self, name)
@@ -669,7 +720,8 @@ class MultiviewFit:
     def from_header(cls, header: dict, arrays: dict[str, np.ndarray], height: int,
                     width: int) -> MultiviewFit:
         """Inverse of :meth:`to_header`; headers written before strobe powers, beam profiles,
-        ambient light and per-view gains give the model they described (``cos^p`` beam)."""
+        ambient light, per-view gains and chosen normal smoothings give the model they
+        described (``cos^p`` beam, :data:`NORMAL_SMOOTHING`)."""
         def optional(name: str):
             value = header.get(name)
             return None if value is None else np.array(value, dtype=np.float64)
@@ -689,7 +741,8 @@ class MultiviewFit:
                    view_gain=arrays.get("multiview_view_gain"),
                    ambient=arrays.get("multiview_ambient"),
                    view_up=arrays.get("multiview_view_up"),
-                   notes=dict(header.get("notes") or {}))
+                   notes=dict(header.get("notes") or {}),
+                   normal_smoothing=header.get("normal_smoothing", NORMAL_SMOOTHING))
 
     def summary(self) -> dict:
         """JSON-able physical parameters (what ``inspect`` and the report show)."""
@@ -704,7 +757,8 @@ class MultiviewFit:
                "residual": per_channel(self.residual),
                "illumination_grid": list(self.illumination.shape[:2]),
                "observations": self.n_observations, "points": self.n_points,
-               "lighting": self.lighting, "notes": self.notes}
+               "lighting": self.lighting, "notes": self.notes,
+               "normal_smoothing": self.normal_smoothing}
         if self.strobe_power is not None:
             out["strobe_power"] = [per_channel(p) for p in self.strobe_power]
         if self.beam_knots is not None:
@@ -1075,7 +1129,8 @@ def fit_multiview(obs: Observations, height: int, width: int, *, rig: Rig | None
                   fit_backscatter: bool = True, offset_bounds: tuple[float, float] = (0.0, 1.0),
                   tilt_bounds: tuple[float, float] = (0.0, 30.0), iterations: int = 8,
                   lighting: str = "auto", stems: Sequence[str] | None = None,
-                  fit_beam: bool = True, fit_gains: bool = True) -> MultiviewFit:
+                  fit_beam: bool = True, fit_gains: bool = True,
+                  normal_smoothing: float | None = None) -> MultiviewFit:
     """Fit water attenuation, illumination, backscatter, the lights and the per-view
     exposure gains to correspondences (module docstring).
 
@@ -1114,6 +1169,12 @@ def fit_multiview(obs: Observations, height: int, width: int, *, rig: Rig | None
         equal powers, the model of older versions).
     fit_gains : bool
         Fit a per-view exposure gain.
+    normal_smoothing : float, optional
+        The normals' smoothing, one of :data:`NORMAL_SCALES`. By default, with observations
+        that carry them (:attr:`Observations.smoothed`), the one whose normals make the
+        views agree best on the search points (each with its own rig search: the rig's
+        offset trades against the normals' tilts), from the finest up until the agreement
+        gets worse; else :data:`NORMAL_SMOOTHING`, the normals ``nc``.
 
     Returns
     -------
@@ -1133,12 +1194,12 @@ def fit_multiview(obs: Observations, height: int, width: int, *, rig: Rig | None
     with threadpool_limits(limits=1, user_api="blas"):
         return _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa,
                           fit_backscatter, offset_bounds, tilt_bounds, iterations, lighting,
-                          stems, bool(fit_beam), bool(fit_gains))
+                          stems, bool(fit_beam), bool(fit_gains), normal_smoothing)
 
 
 def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_backscatter,
                offset_bounds, tilt_bounds, iterations, lighting, stems, fit_beam,
-               fit_gains) -> MultiviewFit:
+               fit_gains, normal_smoothing) -> MultiviewFit:
     if not isinstance(obs, Observations):
         raise SeacolourError(f"obs must be Observations, got {type(obs).__name__}")
     gx, gy = (int(v) for v in grid)
@@ -1147,11 +1208,15 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
     for name, value in (("smoothness", smoothness), ("kappa", kappa)):
         if not (math.isfinite(value) and value >= 0):
             raise SeacolourError(f"{name} must be a finite number >= 0, got {value!r}")
+    scales = _normal_candidates(obs, normal_smoothing)
     if len(obs):
         # Grazing views: the normal's error is multiplied there (and the pixel's footprint
-        # smears over the surface).
+        # smears over the surface). Left out by every candidate's normals, so that they
+        # are compared on the same observations.
         d = np.maximum(np.linalg.norm(obs.xc, axis=1), 1e-300)
-        obs = obs.take(-np.einsum("ij,ij->i", obs.nc, obs.xc) / d >= _MIN_VIEW_COS)
+        normals = obs.nc[:, None] if obs.smoothed is None else obs.smoothed[:, scales]
+        cos = -np.einsum("ikj,ij->ik", normals, obs.xc) / d[:, None]
+        obs = obs.take((cos >= _MIN_VIEW_COS).all(axis=1))
     seen = np.bincount(obs.point)[obs.point] if len(obs) else np.zeros(0, np.int64)
     obs = obs.take(seen >= 2)
     n_multi = len(np.unique(obs.point))
@@ -1163,8 +1228,6 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
                              f"{int(obs.view.max()) + 1}")
     fit_rig = rig is None if fit_rig is None else bool(fit_rig)
     rig = rig if rig is not None else Rig.symmetric(0.3, 5.0)
-    prob = _Problem(obs, height, width, (gx, gy), smoothness)
-    search = prob.subset(_SEARCH_POINTS)
     quick = max(3, iterations // 2)
     p = rig.beam_exponent
 
@@ -1182,15 +1245,44 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
                     0.0, hi, 12)
         return out
 
+    # The rig search's model (strobes, cos^p) scores the candidate normals; sunlight
+    # alone, its own.
+    plain = (_Spec(strobes=True, p=p) if lighting != "sun"
+             else _Spec(strobes=False, ambient=True, gains=True, p=p))
+    first_back, last_rig = None, None
+
+    def searched(k: int | None) -> tuple[_Problem, _Problem, Rig, float]:
+        """The problem with the normals of candidate ``k`` (None: ``nc``), its search
+        points, its rig and the views' disagreement there (mean log robust scale)."""
+        nonlocal first_back, last_rig
+        pr = _Problem(obs if k is None else obs.with_normals(k), height, width, (gx, gy),
+                      smoothness)
+        se = pr.subset(_SEARCH_POINTS)
+        light = se.light(rig)
+        searching = fit_rig and lighting != "sun"
+        if first_back is None and (searching or len(scales) > 1):
+            first_back = backscatters(se, light, plain)  # barely depends on the normals
+        found = rig
+        if searching:
+            # the next candidate's normals are a little smoother: its search goes on from
+            # the last one's rig, one round
+            found = _search_rig(se, last_rig or rig, first_back, kappa, quick, plain,
+                                offset_bounds, tilt_bounds, rounds=1 if last_rig else 2)
+            last_rig = found
+            light = se.light(found)
+        score = float("nan")
+        if len(scales) > 1:
+            score = float(np.mean([math.log(max(_solve_channel(
+                se, se.intensity[:, ch], light, first_back[ch], kappa, quick,
+                spec=plain).scale, 1e-12)) for ch in range(3)]))
+        return pr, se, found, score
+
     notes: dict = {}
-    fitted_rig = False
-    if lighting != "sun":
-        plain = _Spec(strobes=True, p=p)
-        back = backscatters(search, search.light(rig), plain)
-        if fit_rig:
-            rig = _search_rig(search, rig, back, kappa, quick, plain, offset_bounds,
-                              tilt_bounds)
-            fitted_rig = True
+    prob, search, rig, chosen_scale, tried = _choose_normals(searched, obs, scales)
+    if len(tried) > 1:
+        notes.update(_normals_notes(chosen_scale, tried))
+    fitted_rig = bool(fit_rig and lighting != "sun")
+
     def fit_with(chosen: str):
         spec = _Spec(strobes=chosen != "sun", ambient=chosen != "strobes",
                      beam=fit_beam and chosen != "sun", gains=fit_gains or chosen == "sun",
@@ -1230,8 +1322,66 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
                 notes["lighting"] = (f"auto: strobes and ambient light; ambient share R/G/B "
                                      f"{_shares(shares)}, disagreement across views lower by "
                                      f"{_shares(gain)} with it")
-    return _assemble(prob, fits, height, width, back, kappa, rig, fitted_rig, chosen, spec,
-                     stems, notes, len(obs))
+    return replace(_assemble(prob, fits, height, width, back, kappa, rig, fitted_rig, chosen,
+                             spec, stems, notes, len(obs)),
+                   normal_smoothing=chosen_scale)
+
+
+def _normal_candidates(obs: Observations, normal_smoothing: float | None) -> list[int]:
+    """Indices into :data:`NORMAL_SCALES` of the normals a fit tries (``[]``: ``nc`` only)."""
+    if normal_smoothing is None:
+        return [] if obs.smoothed is None else list(range(len(NORMAL_SCALES)))
+    if normal_smoothing not in NORMAL_SCALES:
+        raise SeacolourError(f"normal_smoothing must be one of "
+                             f"{', '.join(map(str, NORMAL_SCALES))}, got {normal_smoothing!r}")
+    if obs.smoothed is None:
+        if normal_smoothing != NORMAL_SMOOTHING:
+            raise SeacolourError(f"normal_smoothing {normal_smoothing} needs observations "
+                                 "with smoothed normals (Observations.smoothed)")
+        return []
+    return [NORMAL_SCALES.index(normal_smoothing)]
+
+
+def _choose_normals(searched, obs: Observations, scales: list[int]):
+    """The candidate normals whose views agree best, from the finest up until the
+    agreement gets worse (it falls while smoothing removes the mesh's noise, then rises as
+    it removes real relief): ``(problem, search points, rig, share, {share: score})``."""
+    if not scales:
+        prob, search, rig, _ = searched(None)
+        return prob, search, rig, NORMAL_SMOOTHING, {}
+    best, tried = None, {}
+    for k in scales:
+        found = searched(k)
+        tried[NORMAL_SCALES[k]] = found[3]
+        if best is not None and not found[3] < best[1][3]:
+            break
+        best = (k, found)
+    k, (prob, search, rig, _) = best
+    return prob, search, rig, NORMAL_SCALES[k], tried
+
+
+NOISY_NORMALS_GAIN = 0.02
+"""The views' agreement gained by the coarsest normals over the finest beyond which the
+mesh's normals are called noisy (a warning): smaller gains say the normals barely matter."""
+
+
+def _normals_notes(share: float, tried: dict[float, float]) -> dict[str, str]:
+    """The fit's notes on its choice of normals: ``normals``, and ``normals_warning`` when
+    the coarsest won by more than :data:`NOISY_NORMALS_GAIN`."""
+    text = (f"smoothed over {share:.0%} of the image's side, where the views agree best "
+            "(disagreement " + ", ".join(f"{math.exp(v):.4f} at {s:.0%}"
+                                         for s, v in tried.items()) + ")")
+    if share != NORMAL_SCALES[-1]:
+        return {"normals": text}
+    gain = 1.0 - math.exp(tried[share] - tried[NORMAL_SCALES[0]])
+    if gain <= NOISY_NORMALS_GAIN:
+        return {"normals": text + f"; the normals barely matter here (the disagreement "
+                                  f"differs by {gain:.1%} across them)"}
+    warning = (f"the mesh's normals are noisy: the views agree best with them smoothed over "
+               f"{share:.0%} of the image's side, the coarsest tried ({gain:.1%} less "
+               "disagreement than the finest), so relief smaller than that is not shaded; "
+               "a denser or less noisy mesh would correct it")
+    return {"normals": text + "; the coarsest tried", "normals_warning": warning}
 
 
 def _shares(values: np.ndarray) -> str:
@@ -1239,8 +1389,9 @@ def _shares(values: np.ndarray) -> str:
 
 
 def _search_rig(search: _Problem, rig: Rig, back: np.ndarray, kappa: float, quick: int,
-                spec: _Spec, offset_bounds, tilt_bounds) -> Rig:
-    """The symmetric pair's offset and tilt by coordinate descent on the robust loss."""
+                spec: _Spec, offset_bounds, tilt_bounds, rounds: int = 2) -> Rig:
+    """The symmetric pair's offset and tilt by coordinate descent on the robust loss,
+    ``rounds`` rounds from ``rig``'s tilt."""
     offset = float(np.linalg.norm(rig.positions[0]))
     tilt = math.degrees(math.atan2(abs(rig.axes[0, 0]), rig.axes[0, 2]))
 
@@ -1260,7 +1411,7 @@ def _search_rig(search: _Problem, rig: Rig, back: np.ndarray, kappa: float, quic
 
     # Coordinate descent, two rounds (offset and tilt trade off a little): offset to
     # ~1 cm of a 1 m bracket, tilt to ~0.5 degree.
-    for _ in range(2):
+    for _ in range(rounds):
         offset = _golden(lambda o, t=tilt: rig_loss(o, t), *offset_bounds, 10)
         tilt = _golden(lambda t, o=offset: rig_loss(o, t), *tilt_bounds, 8)
     return Rig.symmetric(offset, tilt, rig.beam_exponent)
@@ -1375,13 +1526,6 @@ def _reflectance_kernel(image, ranges, normals, rays, log_a, b, back, kappa, pos
                 out[v, u, ch] = signal / gain if gain > 0 else np.nan
 
 
-NORMAL_SMOOTHING = 0.01
-"""Gaussian smoothing of the surface's tangents before the normals are taken, as a share of
-the image's longer side: a mesh's triangles are larger than a pixel, and normals taken
-pixel by pixel from its ray-cast range map jump at every edge, so dividing out the
-Lambertian term printed the triangles into the image as bright and dark facets."""
-
-
 def smooth_normals(ranges: np.ndarray, rays: np.ndarray, share: float = NORMAL_SMOOTHING
                    ) -> np.ndarray:
     """Unit surface normals ``(H, W, 3)`` (camera frame, facing the camera) of a range map.
@@ -1390,10 +1534,9 @@ def smooth_normals(ranges: np.ndarray, rays: np.ndarray, share: float = NORMAL_S
     border, as :func:`numpy.gradient`) are smoothed by a Gaussian of ``share`` times the
     image's longer side, ignoring unknown pixels (normalised convolution), before their
     cross product: a plane keeps its exact normal (its tangents are smooth), a faceted mesh
-    gets smooth ones. NaN where the range is unknown.
+    gets smooth ones. NaN where the range is unknown. Wide blurs run on a reduced image
+    (:func:`_gaussian_blur`).
     """
-    import cv2
-
     ranges = np.asarray(ranges, dtype=np.float32)
     points = ranges[..., None] * np.asarray(rays, dtype=np.float32)
     known = np.isfinite(ranges) & (ranges > 0)
@@ -1405,8 +1548,8 @@ def smooth_normals(ranges: np.ndarray, rays: np.ndarray, share: float = NORMAL_S
         tangent[~valid] = 0.0
         sigma = share * max(ranges.shape)
         if sigma >= 0.5:
-            weight = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), sigma)
-            tangent = cv2.GaussianBlur(tangent, (0, 0), sigma)
+            weight = _gaussian_blur(valid.astype(np.float32), sigma)
+            tangent = _gaussian_blur(tangent, sigma)
             with np.errstate(invalid="ignore", divide="ignore"):
                 tangent = tangent / weight[..., None]
             valid = weight > 1e-3
@@ -1419,6 +1562,28 @@ def smooth_normals(ranges: np.ndarray, rays: np.ndarray, share: float = NORMAL_S
     normal = (normal * facing).astype(np.float32)
     normal[~known] = np.nan
     return np.ascontiguousarray(normal)
+
+
+_PYRAMID_SIGMA = 16.0  # pixels: wider blurs run on an image reduced to about this sigma / 2
+
+
+def _gaussian_blur(values: np.ndarray, sigma: float) -> np.ndarray:
+    """A Gaussian blur of ``sigma`` pixels (reflected border, as cv2's default); a wide one
+    on the image reduced by area averaging and enlarged again (bilinear): the blurred field
+    is smooth at that scale, and a kernel of thousands of pixels on a full-resolution frame
+    (8% of a 6000 px side) would take minutes."""
+    import cv2
+
+    if sigma <= _PYRAMID_SIGMA:
+        return cv2.GaussianBlur(values, (0, 0), sigma)
+    h, w = values.shape[:2]
+    factor = sigma / (_PYRAMID_SIGMA / 2)
+    small = (max(1, round(w / factor)), max(1, round(h / factor)))
+    reduced = cv2.resize(values, small, interpolation=cv2.INTER_AREA)
+    # the reduction's own box of ``factor`` pixels is a blur of about factor / sqrt(12)
+    inner = math.sqrt(max(sigma ** 2 - factor ** 2 / 12.0, 0.25)) / factor
+    blurred = cv2.GaussianBlur(reduced, (0, 0), inner)
+    return cv2.resize(blurred, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def _fill_normals(normals: np.ndarray, unknown: np.ndarray) -> np.ndarray:
@@ -1476,7 +1641,7 @@ def reflectance_image(image: np.ndarray, ranges: np.ndarray, rays: np.ndarray,
     # edge would bend them); the unknown pixels' range and normal filled from their
     # neighbours'.
     ranges = np.ascontiguousarray(refill_ranges(ranges, keep_unknown=True), dtype=np.float32)
-    normals = smooth_normals(ranges, rays)
+    normals = smooth_normals(ranges, rays, fit.normal_smoothing)
     filled = ~np.isfinite(ranges)
     if filled.any() and not filled.all():
         ranges = np.ascontiguousarray(inpaint_ranges(ranges), dtype=np.float32)

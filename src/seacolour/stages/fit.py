@@ -306,6 +306,8 @@ def _calibrate_multiview(found: Survey, mode: str, observer: SurfaceObserver,
         if mode != "auto":
             raise SurveyError(f"{found.root}: {exc}") from None
         not_applicable["multiview"] = f"calibration failed: {exc}"
+    if multiview is not None and "normals_warning" in multiview.notes:
+        log.warning("fit: multiview: %s", multiview.notes["normals_warning"])
     return multiview
 
 

@@ -1,0 +1,210 @@
+"""Multiview normals: the fit chooses their smoothing from the correspondences (a noisy mesh
+gets smoother normals, a sharp one keeps its relief), and the correction uses the choice."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from seacolour.errors import SeacolourError
+from seacolour.multiview import (
+    NORMAL_SCALES,
+    NORMAL_SMOOTHING,
+    MultiviewFit,
+    Observations,
+    Rig,
+    fit_multiview,
+    reflectance_image,
+    smooth_normals,
+)
+from test_multiview import H, W, synthetic_observations
+
+# the synthetic views all look straight down: camera frame = world frame times this
+_DOWN = np.diag([1.0, -1.0, -1.0])
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return Rig.symmetric(0.4, 8.0, 2.0)
+
+
+@pytest.fixture(scope="module")
+def observed(rig):
+    obs, _ = synthetic_observations(rig, n_points=2500, seed=3)
+    first = np.unique(obs.point, return_index=True)[1]
+    world = np.zeros((int(obs.point.max()) + 1, 3))
+    world[obs.point[first]] = obs.nc[first] @ _DOWN  # the true normals, world frame
+    return obs, world
+
+
+def _candidates(obs: Observations, normals: list[np.ndarray]) -> Observations:
+    """The observations with one candidate normal per point for each of NORMAL_SCALES."""
+    unit = [n / np.linalg.norm(n, axis=1, keepdims=True) for n in normals]
+    smoothed = np.stack([n[obs.point] @ _DOWN.T for n in unit], axis=1)
+    return replace(obs, nc=np.ascontiguousarray(smoothed[:, 0]), smoothed=smoothed)
+
+
+def _fit(obs, rig, **kwargs):
+    return fit_multiview(obs, H, W, rig=rig, grid=(8, 6), lighting="strobes", fit_beam=False,
+                         fit_gains=False, **kwargs)
+
+
+def test_a_noisy_mesh_gets_the_smoothing_that_makes_the_views_agree(observed, rig):
+    """Mesh noise tilts each point's normal (the same way in every view); smoothing takes
+    the noise out until it takes the relief out too: the fit picks the least error."""
+    obs, world = observed
+    rng = np.random.default_rng(0)
+    errors = (0.35, 0.15, 0.02, 0.10)  # the normal's error at each candidate smoothing
+    noisy = _candidates(obs, [world + rng.normal(0, e, world.shape) for e in errors])
+    fit = _fit(noisy, rig)
+    assert fit.normal_smoothing == NORMAL_SCALES[2]
+    tried = fit.notes["normals"]
+    assert tried.startswith(f"smoothed over {NORMAL_SCALES[2]:.0%}")
+    assert all(f"at {s:.0%}" in tried for s in NORMAL_SCALES)  # all four, the last worse
+    # the choice can be fixed; the noisiest normals leave the views disagreeing more
+    worst = _fit(noisy, rig, normal_smoothing=NORMAL_SCALES[0])
+    assert worst.normal_smoothing == NORMAL_SCALES[0] and "normals" not in worst.notes
+    assert (worst.residual > 1.5 * fit.residual).all(), (worst.residual, fit.residual)
+
+
+def test_a_sharp_mesh_keeps_its_finest_normals(observed, rig):
+    """Smoothing a sharp mesh flattens its relief (the normals turn toward the mean
+    surface's): the finest candidate wins, and the search stops at the first worse one."""
+    obs, world = observed
+    up = np.array([0.0, 0.0, 1.0])
+    flattened = _candidates(obs, [world + t * (up - world) for t in (0.0, 0.3, 0.6, 0.9)])
+    fit = _fit(flattened, rig)
+    assert fit.normal_smoothing == NORMAL_SMOOTHING
+    assert f"at {NORMAL_SCALES[1]:.0%}" in fit.notes["normals"]
+    assert f"at {NORMAL_SCALES[2]:.0%}" not in fit.notes["normals"]
+
+
+def test_the_coarsest_choice_says_the_mesh_is_noisy(observed, rig):
+    obs, world = observed
+    rng = np.random.default_rng(1)
+    noisy = _candidates(obs, [world + rng.normal(0, e, world.shape)
+                              for e in (0.4, 0.3, 0.2, 0.02)])
+    fit = _fit(noisy, rig)
+    assert fit.normal_smoothing == NORMAL_SCALES[-1]
+    assert fit.notes["normals"].endswith("; the coarsest tried")
+    assert fit.notes["normals_warning"].startswith(
+        "the mesh's normals are noisy: the views agree best with them smoothed over 8% of "
+        "the image's side, the coarsest tried (")
+
+
+def test_normals_that_barely_matter_are_said_to():
+    """Candidates that agree about as well (a flat seafloor, or sunlight from above: the
+    real ROV set's disagreement moved by 0.2%) may let the coarsest win by a hair, which is
+    no evidence of a noisy mesh: no warning, and the note gives the number."""
+    from seacolour.multiview import _normals_notes
+
+    def tried(*scales):
+        return dict(zip(NORMAL_SCALES, np.log(scales), strict=True))
+
+    hair = _normals_notes(0.08, tried(0.2935, 0.2934, 0.2934, 0.2929))
+    assert set(hair) == {"normals"}
+    assert hair["normals"].endswith("the normals barely matter here (the disagreement "
+                                    "differs by 0.2% across them)")
+    noisy = _normals_notes(0.08, tried(0.098, 0.095, 0.093, 0.090))
+    assert "(8.2% less disagreement than the finest)" in noisy["normals_warning"]
+    assert _normals_notes(0.04, tried(0.098, 0.095, 0.093, 0.094)) == {"normals": (
+        "smoothed over 4% of the image's side, where the views agree best (disagreement "
+        "0.0980 at 1%, 0.0950 at 2%, 0.0930 at 4%, 0.0940 at 8%)")}
+
+
+def test_observations_without_candidates_use_their_normals(observed, rig):
+    obs, _ = observed
+    assert obs.smoothed is None
+    fit = _fit(obs, rig)
+    assert fit.normal_smoothing == NORMAL_SMOOTHING and "normals" not in fit.notes
+    with pytest.raises(SeacolourError, match="normal_smoothing 0.04 needs observations "
+                                             "with smoothed normals"):
+        _fit(obs, rig, normal_smoothing=0.04)
+    with pytest.raises(SeacolourError, match=r"normal_smoothing must be one of 0.01, 0.02, "
+                                             r"0.04, 0.08, got 0.03"):
+        _fit(obs, rig, normal_smoothing=0.03)
+
+
+def test_candidate_normals_ride_along_take_and_concat(observed):
+    obs, world = observed
+    both = _candidates(obs, [world] * len(NORMAL_SCALES))
+    rows = np.arange(0, len(both) - 1, 7)
+    taken = both.take(rows)
+    np.testing.assert_array_equal(taken.smoothed, both.smoothed[rows])
+    joined = Observations.concat([taken, both.take(rows + 1)])
+    assert joined.smoothed.shape == (2 * len(rows), len(NORMAL_SCALES), 3)
+    # a part without them: the whole has none (nothing to choose from for its rows)
+    assert Observations.concat([taken, obs.take(rows)]).smoothed is None
+    np.testing.assert_array_equal(both.with_normals(2).nc, both.smoothed[:, 2])
+    with pytest.raises(SeacolourError, match=r"smoothed must have shape \(3, 4, 3\), "
+                                             r"got \(3, 2, 3\)"):
+        Observations(obs.point[:3], obs.uv[:3], obs.xc[:3], obs.nc[:3], obs.intensity[:3],
+                     smoothed=np.zeros((3, 2, 3)))
+
+
+def test_the_correction_uses_the_chosen_smoothing_and_files_keep_it(rig):
+    """A bumpy surface: the chosen smoothing changes the shading divided out, the header
+    round trip keeps it, and a header from before the choice reads as the old 1%."""
+    import cv2
+
+    h, w = 96, 128
+    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = np.dstack([(jj - w / 2) / 120.0, (ii - h / 2) / 120.0, np.ones((h, w))])
+    rays = (rays / np.linalg.norm(rays, axis=2, keepdims=True)).astype(np.float32)
+    depth = 2.0 + 0.05 * np.sin(jj / 6.0) * np.cos(ii / 5.0)
+    ranges = (depth / rays[..., 2]).astype(np.float32)
+    image = np.full((h, w, 3), 0.3, np.float32)
+    base = {"attenuation": [0.4, 0.1, 0.08], "backscatter": [0.0] * 3, "kappa": 0.8,
+            "rig": rig.to_dict(), "rig_fitted": False, "reflectance_mean": [1.0] * 3,
+            "reflectance_std": [1.0] * 3, "residual": [0.0] * 3, "observations": 1,
+            "points": 1}
+    grid = np.zeros((6, 8, 3))
+    old = MultiviewFit.from_header(base, {"illumination": grid}, h, w)
+    assert old.normal_smoothing == NORMAL_SMOOTHING
+    coarse = replace(old, normal_smoothing=0.08)
+    header, arrays = coarse.to_header()
+    again = MultiviewFit.from_header(header, arrays, h, w)
+    assert again.normal_smoothing == 0.08 and again.summary()["normal_smoothing"] == 0.08
+    fine_refl = reflectance_image(image, ranges, rays, old)
+    coarse_refl = reflectance_image(image, ranges, rays, again)
+    # the bumps' shading (a period of ~35 px, above the lights' smooth pattern) is divided
+    # out at 1%, mostly smoothed away at 8%
+    def bumps(refl):
+        log = np.log(refl[..., 1]).astype(np.float32)
+        return float(np.std((log - cv2.GaussianBlur(log, (0, 0), 12.0))[16:-16, 16:-16]))
+
+    assert bumps(fine_refl) > 2 * bumps(coarse_refl), (bumps(fine_refl), bumps(coarse_refl))
+    with pytest.raises(SeacolourError, match=r"normal_smoothing must be a number in "
+                                             r"\[0, 0.5\], got 'x'"):
+        MultiviewFit.from_header({**base, "normal_smoothing": "x"}, {"illumination": grid},
+                                 h, w)
+
+
+def test_wide_smoothing_on_a_reduced_image_matches_the_full_blur():
+    """Sigma beyond 16 px runs on a reduced image: the normals agree with the full-size
+    Gaussian's to a small fraction of a degree on a smooth surface, at a share of the cost."""
+    import cv2
+
+    import seacolour.multiview as mv
+
+    h, w = 300, 400
+    rng = np.random.default_rng(0)
+    field = cv2.GaussianBlur(rng.normal(0, 1, (h, w, 3)).astype(np.float32), (0, 0), 6.0)
+    sigma = 0.08 * w
+    reduced = mv._gaussian_blur(field, sigma)
+    full = cv2.GaussianBlur(field, (0, 0), sigma)
+    assert reduced.shape == full.shape
+    assert np.abs(reduced - full)[40:-40, 40:-40].max() < 0.05 * np.abs(full).max()
+    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = np.dstack([(jj - w / 2) / 300.0, (ii - h / 2) / 300.0, np.ones((h, w))])
+    rays = (rays / np.linalg.norm(rays, axis=2, keepdims=True)).astype(np.float32)
+    ranges = ((2.0 + 0.1 * np.sin(jj / 40.0)) / rays[..., 2]).astype(np.float32)
+    normals = smooth_normals(ranges, rays, 0.08)
+    saved = mv._PYRAMID_SIGMA
+    try:
+        mv._PYRAMID_SIGMA = 1e9  # the full-size blur
+        exact = smooth_normals(ranges, rays, 0.08)
+    finally:
+        mv._PYRAMID_SIGMA = saved
+    angle = np.degrees(np.arccos(np.clip((normals * exact).sum(axis=2), -1, 1)))
+    assert angle[40:-40, 40:-40].max() < 0.2, angle.max()
