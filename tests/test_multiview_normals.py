@@ -92,10 +92,10 @@ def test_the_coarsest_choice_says_the_mesh_is_noisy(observed, rig):
         "the image's side, the coarsest tried (")
 
 
-def test_normals_that_barely_matter_are_said_to():
-    """Candidates that agree about as well (a flat seafloor, or sunlight from above: the
-    real ROV set's disagreement moved by 0.2%) may let the coarsest win by a hair, which is
-    no evidence of a noisy mesh: no warning, and the note gives the number."""
+def test_a_coarsest_choice_by_a_hair_is_no_warning():
+    """Candidates that agree about as well (sunlight from above: the real ROV set's
+    disagreement moved by 0.2%) may let the coarsest win by a hair, which is weak evidence
+    of a noisy mesh: no warning, and the note gives the number."""
     from seacolour.multiview import _normals_notes
 
     def tried(*scales):
@@ -103,8 +103,8 @@ def test_normals_that_barely_matter_are_said_to():
 
     hair = _normals_notes(0.08, tried(0.2935, 0.2934, 0.2934, 0.2929))
     assert set(hair) == {"normals"}
-    assert hair["normals"].endswith("the normals barely matter here (the disagreement "
-                                    "differs by 0.2% across them)")
+    assert hair["normals"].endswith("; the coarsest tried, by 0.2% only: weak evidence of "
+                                    "a noisy mesh")
     noisy = _normals_notes(0.08, tried(0.098, 0.095, 0.093, 0.090))
     assert "(8.2% less disagreement than the finest)" in noisy["normals_warning"]
     assert _normals_notes(0.04, tried(0.098, 0.095, 0.093, 0.094)) == {"normals": (

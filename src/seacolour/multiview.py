@@ -1362,7 +1362,7 @@ def _choose_normals(searched, obs: Observations, scales: list[int]):
 
 NOISY_NORMALS_GAIN = 0.02
 """The views' agreement gained by the coarsest normals over the finest beyond which the
-mesh's normals are called noisy (a warning): smaller gains say the normals barely matter."""
+mesh's normals are called noisy (a warning); a smaller gain is said to be weak evidence."""
 
 
 def _normals_notes(share: float, tried: dict[float, float]) -> dict[str, str]:
@@ -1375,8 +1375,8 @@ def _normals_notes(share: float, tried: dict[float, float]) -> dict[str, str]:
         return {"normals": text}
     gain = 1.0 - math.exp(tried[share] - tried[NORMAL_SCALES[0]])
     if gain <= NOISY_NORMALS_GAIN:
-        return {"normals": text + f"; the normals barely matter here (the disagreement "
-                                  f"differs by {gain:.1%} across them)"}
+        return {"normals": text + f"; the coarsest tried, by {gain:.1%} only: weak "
+                                  "evidence of a noisy mesh"}
     warning = (f"the mesh's normals are noisy: the views agree best with them smoothed over "
                f"{share:.0%} of the image's side, the coarsest tried ({gain:.1%} less "
                "disagreement than the finest), so relief smaller than that is not shaded; "
