@@ -58,7 +58,8 @@ Observations at grazing incidence (normal unreliable) are left out; :class:`Surf
 also leaves out those at depth edges. The per-view gains of the three channels are pooled
 (exposure is colour-neutral) and the channels refitted with them. The backscatter of each
 channel and the rig's strobe offset and tilt are found by 1-D searches on the robust
-residual scale. The global colour balance is then grey world on the fitted reflectances
+residual scale, and the normals' smoothing (:data:`NORMAL_SCALES`) by the same scale with
+each candidate's own rig. The global colour balance is then grey world on the fitted reflectances
 (target mean and standard deviation, Eq. 13-14), the only place the grey-world assumption
 remains.
 
