@@ -59,9 +59,9 @@ also leaves out those at depth edges. The per-view gains of the three channels a
 (exposure is colour-neutral) and the channels refitted with them. The backscatter of each
 channel and the rig's strobe offset and tilt are found by 1-D searches on the robust
 residual scale, and the normals' smoothing (:data:`NORMAL_SCALES`) by the same scale with
-each candidate's own rig. The global colour balance is then grey world on the fitted reflectances
-(target mean and standard deviation, Eq. 13-14), the only place the grey-world assumption
-remains.
+each candidate's own rig. The global colour balance is then grey world on the fitted
+reflectances (target mean and standard deviation, Eq. 13-14), the only place the grey-world
+assumption remains.
 
 Correction (:func:`correct_multiview`): from the range map and the camera rays each pixel
 has its 3D point and surface normal in the camera frame, hence every term of the model;
@@ -493,8 +493,8 @@ class SurfaceObserver:
         if (view.camera.height, view.camera.width) == ranges.shape:
             refilled = refill_ranges(ranges, edges=edges, keep_unknown=True)
             rays = view.camera.pixel_rays().astype(np.float32)
-            for k, share in enumerate(NORMAL_SCALES):
-                rendered = smooth_normals(refilled, rays, share)[row, col]
+            for k, normals in enumerate(_smooth_normals_at(refilled, rays, NORMAL_SCALES)):
+                rendered = normals[row, col]
                 known = np.isfinite(rendered).all(axis=1)
                 smoothed[known, k] = rendered[known]
         number = self.stems.index(stem) if stem in self.stems else 0
@@ -1538,31 +1538,44 @@ def smooth_normals(ranges: np.ndarray, rays: np.ndarray, share: float = NORMAL_S
     gets smooth ones. NaN where the range is unknown. Wide blurs run on a reduced image
     (:func:`_gaussian_blur`).
     """
+    return _smooth_normals_at(ranges, rays, (share,))[0]
+
+
+def _smooth_normals_at(ranges: np.ndarray, rays: np.ndarray, shares: Sequence[float]
+                       ) -> list[np.ndarray]:
+    """:func:`smooth_normals` at each of ``shares``, the points and tangents taken once."""
     ranges = np.asarray(ranges, dtype=np.float32)
     points = ranges[..., None] * np.asarray(rays, dtype=np.float32)
     known = np.isfinite(ranges) & (ranges > 0)
     points[~known] = np.nan
-    tangents = []
+    raw = []
     for axis in (1, 0):
         tangent = np.gradient(points, axis=axis)
         valid = np.isfinite(tangent).all(axis=2)
         tangent[~valid] = 0.0
+        raw.append((tangent, valid))
+    out = []
+    for share in shares:
         sigma = share * max(ranges.shape)
-        if sigma >= 0.5:
-            weight = _gaussian_blur(valid.astype(np.float32), sigma)
-            tangent = _gaussian_blur(tangent, sigma)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                tangent = tangent / weight[..., None]
-            valid = weight > 1e-3
-        tangent[~valid] = np.nan
-        tangents.append(tangent)
-    normal = np.cross(tangents[0], tangents[1])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        normal /= np.linalg.norm(normal, axis=2, keepdims=True)
-        facing = np.where((normal * points).sum(axis=2, keepdims=True) > 0, -1.0, 1.0)
-    normal = (normal * facing).astype(np.float32)
-    normal[~known] = np.nan
-    return np.ascontiguousarray(normal)
+        tangents = []
+        for tangent, valid in raw:
+            if sigma >= 0.5:
+                weight = _gaussian_blur(valid.astype(np.float32), sigma)
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    tangent = _gaussian_blur(tangent, sigma) / weight[..., None]
+                valid = weight > 1e-3
+            else:
+                tangent = tangent.copy()
+            tangent[~valid] = np.nan
+            tangents.append(tangent)
+        normal = np.cross(tangents[0], tangents[1])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            normal /= np.linalg.norm(normal, axis=2, keepdims=True)
+            facing = np.where((normal * points).sum(axis=2, keepdims=True) > 0, -1.0, 1.0)
+        normal = (normal * facing).astype(np.float32)
+        normal[~known] = np.nan
+        out.append(np.ascontiguousarray(normal))
+    return out
 
 
 _PYRAMID_SIGMA = 16.0  # pixels: wider blurs run on an image reduced to about this sigma / 2
