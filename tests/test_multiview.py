@@ -216,7 +216,7 @@ def test_a_given_rig_through_the_cli_and_what_inspect_and_plots_show(sim_survey,
                  "(+0.400, +0.000, +0.000)", "residual disagreement across views",
                  "  lighting: ", "(auto: ", "strobe power (relative to the first)",
                  "  normals: smoothed over ", "of the image's side, where the views agree "
-                 "best (disagreement "):
+                 "best (inconsistency on ", " SfM tracks "):
         assert text in shown.output
     bad = runner.invoke(app, ["-q", "fit", str(sim_survey.survey), "--mode", "multiview",
                               "--lighting", "moon", "--out", str(tmp_path / "x.npz")])

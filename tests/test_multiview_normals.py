@@ -54,13 +54,14 @@ def test_a_noisy_mesh_gets_the_smoothing_that_makes_the_views_agree(observed, ri
     the noise out until it takes the relief out too: the fit picks the least error."""
     obs, world = observed
     rng = np.random.default_rng(0)
-    errors = (0.35, 0.15, 0.02, 0.10)  # the normal's error at each candidate smoothing
+    errors = (0.35, 0.15, 0.02, 0.10, 0.20)  # the normal's error at each candidate
     noisy = _candidates(obs, [world + rng.normal(0, e, world.shape) for e in errors])
     fit = _fit(noisy, rig)
     assert fit.normal_smoothing == NORMAL_SCALES[2]
     tried = fit.notes["normals"]
     assert tried.startswith(f"smoothed over {NORMAL_SCALES[2]:.0%}")
-    assert all(f"at {s:.0%}" in tried for s in NORMAL_SCALES)  # all four, the last worse
+    assert all(f"at {s:.0%}" in tried for s in NORMAL_SCALES[:4])  # up to the first worse
+    assert f"at {NORMAL_SCALES[4]:.0%}" not in tried
     # the choice can be fixed; the noisiest normals leave the views disagreeing more
     worst = _fit(noisy, rig, normal_smoothing=NORMAL_SCALES[0])
     assert worst.normal_smoothing == NORMAL_SCALES[0] and "normals" not in worst.notes
@@ -72,7 +73,7 @@ def test_a_sharp_mesh_keeps_its_finest_normals(observed, rig):
     surface's): the finest candidate wins, and the search stops at the first worse one."""
     obs, world = observed
     up = np.array([0.0, 0.0, 1.0])
-    flattened = _candidates(obs, [world + t * (up - world) for t in (0.0, 0.3, 0.6, 0.9)])
+    flattened = _candidates(obs, [world + t * (up - world) for t in (0.0, 0.3, 0.6, 0.8, 0.9)])
     fit = _fit(flattened, rig)
     assert fit.normal_smoothing == NORMAL_SMOOTHING
     assert f"at {NORMAL_SCALES[1]:.0%}" in fit.notes["normals"]
@@ -83,12 +84,12 @@ def test_the_coarsest_choice_says_the_mesh_is_noisy(observed, rig):
     obs, world = observed
     rng = np.random.default_rng(1)
     noisy = _candidates(obs, [world + rng.normal(0, e, world.shape)
-                              for e in (0.4, 0.3, 0.2, 0.02)])
+                              for e in (0.4, 0.3, 0.2, 0.1, 0.02)])
     fit = _fit(noisy, rig)
     assert fit.normal_smoothing == NORMAL_SCALES[-1]
     assert fit.notes["normals"].endswith("; the coarsest tried")
     assert fit.notes["normals_warning"].startswith(
-        "the mesh's normals are noisy: the views agree best with them smoothed over 8% of "
+        "the mesh's normals are noisy: the views agree best with them smoothed over 16% of "
         "the image's side, the coarsest tried (")
 
 
@@ -101,15 +102,16 @@ def test_a_coarsest_choice_by_a_hair_is_no_warning():
     def tried(*scales):
         return dict(zip(NORMAL_SCALES, np.log(scales), strict=True))
 
-    hair = _normals_notes(0.08, tried(0.2935, 0.2934, 0.2934, 0.2929))
+    hair = _normals_notes(0.16, tried(0.2935, 0.2934, 0.2934, 0.2931, 0.2929))
     assert set(hair) == {"normals"}
     assert hair["normals"].endswith("; the coarsest tried, by 0.2% only: weak evidence of "
                                     "a noisy mesh")
-    noisy = _normals_notes(0.08, tried(0.098, 0.095, 0.093, 0.090))
+    noisy = _normals_notes(0.16, tried(0.098, 0.095, 0.093, 0.092, 0.090))
     assert "(8.2% less disagreement than the finest)" in noisy["normals_warning"]
-    assert _normals_notes(0.04, tried(0.098, 0.095, 0.093, 0.094)) == {"normals": (
-        "smoothed over 4% of the image's side, where the views agree best (disagreement "
-        "0.0980 at 1%, 0.0950 at 2%, 0.0930 at 4%, 0.0940 at 8%)")}
+    assert _normals_notes(0.04, dict(list(tried(0.098, 0.095, 0.093, 0.094, 0.1).items())[
+        :4])) == {"normals": (
+            "smoothed over 4% of the image's side, where the views agree best (disagreement "
+            "0.0980 at 1%, 0.0950 at 2%, 0.0930 at 4%, 0.0940 at 8%)")}
 
 
 def test_observations_without_candidates_use_their_normals(observed, rig):
@@ -121,7 +123,7 @@ def test_observations_without_candidates_use_their_normals(observed, rig):
                                              "with smoothed normals"):
         _fit(obs, rig, normal_smoothing=0.04)
     with pytest.raises(SeacolourError, match=r"normal_smoothing must be one of 0.01, 0.02, "
-                                             r"0.04, 0.08, got 0.03"):
+                                             r"0.04, 0.08, 0.16, got 0.03"):
         _fit(obs, rig, normal_smoothing=0.03)
 
 
@@ -136,7 +138,7 @@ def test_candidate_normals_ride_along_take_and_concat(observed):
     # a part without them: the whole has none (nothing to choose from for its rows)
     assert Observations.concat([taken, obs.take(rows)]).smoothed is None
     np.testing.assert_array_equal(both.with_normals(2).nc, both.smoothed[:, 2])
-    with pytest.raises(SeacolourError, match=r"smoothed must have shape \(3, 4, 3\), "
+    with pytest.raises(SeacolourError, match=r"smoothed must have shape \(3, 5, 3\), "
                                              r"got \(3, 2, 3\)"):
         Observations(obs.point[:3], obs.uv[:3], obs.xc[:3], obs.nc[:3], obs.intensity[:3],
                      smoothed=np.zeros((3, 2, 3)))
@@ -208,3 +210,100 @@ def test_wide_smoothing_on_a_reduced_image_matches_the_full_blur():
         mv._PYRAMID_SIGMA = saved
     angle = np.degrees(np.arccos(np.clip((normals * exact).sum(axis=2), -1, 1)))
     assert angle[40:-40, 40:-40].max() < 0.2, angle.max()
+
+
+def _scoring(obs: Observations, every: int = 4) -> np.ndarray:
+    """A mask of the rows of every ``every``-th point: the held SfM tracks' stand-in."""
+    return obs.point % every == 0
+
+
+def test_sfm_tracks_choose_the_normals_and_are_not_fitted(observed, rig):
+    """Scoring rows (SfM tracks) choose the candidate where their reflectances agree best,
+    even where the fit's own points would choose another, and take no part in the fit."""
+    obs, world = observed
+    rng = np.random.default_rng(4)
+    k = len(NORMAL_SCALES)
+    own = [world + rng.normal(0, e, world.shape) for e in (0.35, 0.15, 0.02, *[0.1] * (k - 3))]
+    held = [world + rng.normal(0, e, world.shape) for e in (0.35, 0.02, 0.15, *[0.3] * (k - 3))]
+    scoring = _scoring(obs)
+    both = _candidates(obs, own)
+    both = replace(both, smoothed=np.where(scoring[:, None, None],
+                                           _candidates(obs, held).smoothed, both.smoothed),
+                   scoring=scoring)
+    both = replace(both, nc=np.ascontiguousarray(both.smoothed[:, 0]))
+    fit = _fit(both, rig)
+    n_tracks = len(np.unique(obs.point[scoring]))
+    assert fit.normal_smoothing == NORMAL_SCALES[1], fit.notes
+    assert (f"where the views agree best (inconsistency on {n_tracks} SfM tracks "
+            in fit.notes["normals"])
+    assert f"at {NORMAL_SCALES[2]:.0%}" in fit.notes["normals"]  # the first worse one
+    assert f"at {NORMAL_SCALES[3]:.0%}" not in fit.notes["normals"]
+    # without the tracks the fit's own points choose (their best is the third)
+    alone = _fit(both.take(~scoring), rig)
+    assert alone.normal_smoothing == NORMAL_SCALES[2]
+    assert "(disagreement " in alone.notes["normals"]
+    # the tracks are not fitted: with the choice fixed, scrambling their intensities
+    # changes nothing, and the observations counted are the fit's
+    fixed = _fit(both, rig, normal_smoothing=NORMAL_SCALES[1])
+    scrambled = replace(both, intensity=np.where(
+        scoring[:, None], rng.uniform(0.01, 1.0, both.intensity.shape),
+        both.intensity).astype(np.float32))
+    again = _fit(scrambled, rig, normal_smoothing=NORMAL_SCALES[1])
+    np.testing.assert_array_equal(fixed.attenuation, again.attenuation)
+    np.testing.assert_array_equal(fixed.illumination, again.illumination)
+    assert fixed.n_observations == again.n_observations
+    assert fixed.n_observations < int((~scoring).sum()) + 1
+
+
+def test_too_few_tracks_leave_the_choice_to_the_fit_s_points(observed, rig):
+    from seacolour.multiview import MIN_SCORING_TRACKS
+
+    obs, world = observed
+    rng = np.random.default_rng(5)
+    k = len(NORMAL_SCALES)
+    noisy = _candidates(obs, [world + rng.normal(0, e, world.shape)
+                              for e in (0.35, 0.15, 0.02, *[0.1] * (k - 3))])
+    points = np.unique(obs.point)[:MIN_SCORING_TRACKS - 1]
+    few = replace(noisy, scoring=np.isin(obs.point, points))
+    fit = _fit(few, rig)
+    assert fit.normal_smoothing == NORMAL_SCALES[2]
+    assert "(disagreement " in fit.notes["normals"]
+    with pytest.raises(SeacolourError, match=r"scoring must have shape \(3,\), got \(2,\)"):
+        Observations(obs.point[:3], obs.uv[:3], obs.xc[:3], obs.nc[:3], obs.intensity[:3],
+                     scoring=np.zeros(2, bool))
+
+
+def test_the_observer_samples_the_tracks_where_the_correction_would(sim_survey):
+    """Each image's scoring rows sit on its tracks' fit part: their camera-frame point
+    projects back onto the track's pixel at the range map's range, numbered after the
+    surface points; the held-out part stays unseen."""
+    from seacolour.correspondence import read_tracks
+    from seacolour.multiview import SurfaceObserver
+    from seacolour.sfm import read_mesh, read_model
+    from seacolour.survey import discover_survey, read_image, read_range
+
+    survey = discover_survey(sim_survey.survey)
+    views = read_model(survey.sfm)
+    tracks = read_tracks(survey.sfm)
+    names = {item.stem: item.image.name for item in survey.items}
+    observer = SurfaceObserver.of(*read_mesh(survey.mesh), views, n_points=4000,
+                                  tracks=tracks, names=names)
+    item = survey.items[3]
+    ranges = read_range(item.range)
+    obs = observer(item.stem, read_image(item.image), ranges)
+    rows = obs.take(obs.scoring)
+    assert len(rows) > 20 and (~obs.scoring).sum() > 100
+    assert (rows.point >= len(observer.points)).all()
+    assert (obs.point[~obs.scoring] < len(observer.points)).all()
+    fit_part = tracks.in_image(item.image.name, "fit")
+    assert set(rows.point - len(observer.points)) <= set(tracks.point[fit_part].tolist())
+    view = observer.views[item.stem]
+    np.testing.assert_allclose(view.camera.img_from_cam(rows.xc), rows.uv, atol=1e-6)
+    matched = {tuple(p) for p in tracks.uv[fit_part]}
+    assert all(tuple(p) in matched for p in rows.uv)
+    col, row = np.floor(rows.uv).astype(int).T
+    np.testing.assert_allclose(np.linalg.norm(rows.xc, axis=1), ranges[row, col], rtol=0.05)
+    assert rows.smoothed.shape == (len(rows), len(NORMAL_SCALES), 3)
+    # without tracks: the surface points only
+    plain = SurfaceObserver.of(*read_mesh(survey.mesh), views, n_points=4000)
+    assert not plain(item.stem, read_image(item.image), ranges).scoring.any()

@@ -58,8 +58,14 @@ Observations at grazing incidence (normal unreliable) are left out; :class:`Surf
 also leaves out those at depth edges. The per-view gains of the three channels are pooled
 (exposure is colour-neutral) and the channels refitted with them. The backscatter of each
 channel and the rig's strobe offset and tilt are found by 1-D searches on the robust
-residual scale, and the normals' smoothing (:data:`NORMAL_SCALES`) by the same scale with
-each candidate's own rig. The global colour balance is then grey world on the fitted
+residual scale. The normals' smoothing (:data:`NORMAL_SCALES`) is chosen on
+correspondences the fit does not use, the survey's SfM tracks: each candidate, with its
+own rig, corrects the tracks' observations as the correction would (grazing views too),
+and the lowest inconsistency index wins (the variance of a track's views over the total,
+as :mod:`seacolour.evaluate` and ``--mode auto`` score; the fit's robust scale on its own
+points preferred 4% where 16% scored 0.039 against 0.061 on a 3 cm-noisy mesh, because it
+discounts the few grazing views that a noisy normal ruins). Without tracks the robust scale
+on the fit's points decides. The global colour balance is then grey world on the fitted
 reflectances (target mean and standard deviation, Eq. 13-14), the only place the grey-world
 assumption remains.
 
@@ -78,6 +84,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numba import njit
@@ -85,13 +92,18 @@ from numba import njit
 from seacolour.errors import SeacolourError
 from seacolour.fit import check_target
 from seacolour.geometry import ViewCuller, clean_footprint, sample_bilinear, sample_surface_points
+from seacolour.pointstats import PointStats, inconsistency_index
 from seacolour.rangemap import depth_edges, inpaint_ranges, refill_ranges
 from seacolour.sfm.model import View
+
+if TYPE_CHECKING:
+    from seacolour.correspondence import Tracks
 
 __all__ = [
     "AMBIENT_DIRECT",
     "BEAM_KNOTS",
     "LIGHTINGS",
+    "MIN_SCORING_TRACKS",
     "NEGLIGIBLE_SHARE",
     "NORMAL_SCALES",
     "NORMAL_SMOOTHING",
@@ -122,9 +134,10 @@ Lambertian term printed the triangles into the image as bright and dark facets. 
 smoothing :func:`fit_multiview` chooses (:data:`NORMAL_SCALES`), and that of models saved
 before it chose."""
 
-NORMAL_SCALES = (NORMAL_SMOOTHING, 0.02, 0.04, 0.08)
+NORMAL_SCALES = (NORMAL_SMOOTHING, 0.02, 0.04, 0.08, 0.16)
 """The normal smoothings (shares of the image's longer side) :func:`fit_multiview` chooses
-from: the one whose normals make the views agree best on the search points. A mesh is only
+from: the one whose normals make the views agree best on the survey's SfM tracks (else on
+the fit's own points). A mesh is only
 as good as its reconstruction: noisy (a few cm of height noise over a few dm) its normals
 tilt by tens of degrees and the Lambertian term adds that noise to every correction, while a
 sharp mesh's boulders lose their shading when smoothed. Which applies is measured on the
@@ -384,6 +397,9 @@ class Observations:
     smoothed : numpy.ndarray, optional
         ``(M, K, 3)`` the normal smoothed by each of :data:`NORMAL_SCALES` (``nc`` is the
         first), for :func:`fit_multiview` to choose from; None: ``nc`` only.
+    scoring : numpy.ndarray, optional
+        ``(M,)`` bool: the row is a correspondence that scores the fit and is not fitted
+        (an SfM track's observation, :class:`SurfaceObserver`); default all False.
     """
 
     point: np.ndarray
@@ -394,11 +410,16 @@ class Observations:
     view: np.ndarray | None = None
     up: np.ndarray | None = None
     smoothed: np.ndarray | None = None
+    scoring: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         m = len(self.point)
         if self.view is None:
             self.view = np.zeros(m, np.int64)
+        self.scoring = (np.zeros(m, bool) if self.scoring is None
+                        else np.asarray(self.scoring, dtype=bool))
+        if self.scoring.shape != (m,):
+            raise SeacolourError(f"scoring must have shape ({m},), got {self.scoring.shape}")
         if self.up is None:
             self.up = np.tile(_DEFAULT_UP, (m, 1))
         if self.smoothed is not None and np.shape(self.smoothed) != (m, len(NORMAL_SCALES), 3):
@@ -420,12 +441,13 @@ class Observations:
         smoothed = None if any(p.smoothed is None for p in parts) else np.concatenate(
             [p.smoothed for p in parts])
         return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in _FIELDS),
-                   smoothed=smoothed)
+                   smoothed=smoothed, scoring=np.concatenate([p.scoring for p in parts]))
 
     def take(self, rows: np.ndarray) -> Observations:
         """The observations selected by ``rows`` (a mask or indices)."""
         return Observations(*(getattr(self, f)[rows] for f in _FIELDS),
-                            smoothed=None if self.smoothed is None else self.smoothed[rows])
+                            smoothed=None if self.smoothed is None else self.smoothed[rows],
+                            scoring=self.scoring[rows])
 
     def with_normals(self, scale: int) -> Observations:
         """The same observations with the normals of :data:`NORMAL_SCALES` ``[scale]``."""
@@ -450,6 +472,11 @@ class SurfaceObserver:
     are left out (their range and normal are the least certain). :attr:`stems` numbers
     the views (:attr:`Observations.view`); :attr:`up` is the survey's mean viewing
     direction reversed (world frame), the ambient light's "up".
+
+    With :attr:`tracks` (the survey's SfM tracks; :attr:`names` maps a stem to its image's
+    name in them), each image's observations also hold its tracks' fit part as scoring rows
+    (:attr:`Observations.scoring`, points numbered after the surface points): feature
+    matches that the mesh did not make, on which :func:`fit_multiview` chooses the normals.
     """
 
     points: np.ndarray = field(repr=False)
@@ -459,17 +486,21 @@ class SurfaceObserver:
     tolerance: float = 0.02
     stems: tuple[str, ...] = ()
     up: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]), repr=False)
+    tracks: Tracks | None = field(default=None, repr=False)
+    names: dict[str, str] = field(default_factory=dict, repr=False)
 
     @classmethod
     def of(cls, vertices: np.ndarray, faces: np.ndarray, views: Sequence[View],
-           n_points: int = 20000, seed: int = 0) -> SurfaceObserver:
+           n_points: int = 20000, seed: int = 0, tracks: Tracks | None = None,
+           names: dict[str, str] | None = None) -> SurfaceObserver:
         points, face = sample_surface_points(vertices, faces, n_points, seed)
         tri = vertices[faces[face]]
         normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
         views = list(views)
         return cls(points, normals, {v.stem: v for v in views}, ViewCuller(points),
-                   stems=tuple(sorted(v.stem for v in views)), up=survey_up(views))
+                   stems=tuple(sorted(v.stem for v in views)), up=survey_up(views),
+                   tracks=tracks, names=dict(names or {}))
 
     def __call__(self, stem: str, image: np.ndarray, ranges: np.ndarray | None
                  ) -> Observations:
@@ -490,19 +521,49 @@ class SurfaceObserver:
         nc = self.normals[index] @ view.rotation.T
         nc[np.einsum("ij,ij->i", nc, xc) > 0] *= -1.0  # face the camera
         smoothed = np.repeat(nc[:, None, :], len(NORMAL_SCALES), axis=1)
+        scales = None
         if (view.camera.height, view.camera.width) == ranges.shape:
             refilled = refill_ranges(ranges, edges=edges, keep_unknown=True)
             rays = view.camera.pixel_rays().astype(np.float32)
-            for k, normals in enumerate(_smooth_normals_at(refilled, rays, NORMAL_SCALES)):
+            scales = _smooth_normals_at(refilled, rays, NORMAL_SCALES)
+            for k, normals in enumerate(scales):
                 rendered = normals[row, col]
                 known = np.isfinite(rendered).all(axis=1)
                 smoothed[known, k] = rendered[known]
         number = self.stems.index(stem) if stem in self.stems else 0
-        up = np.tile(view.rotation @ self.up, (len(index), 1))
-        return Observations(index.astype(np.int64), uv, xc,
-                            np.ascontiguousarray(smoothed[:, 0]),
-                            sample_bilinear(image, uv).astype(np.float32),
-                            np.full(len(index), number, np.int64), up, smoothed)
+        up = view.rotation @ self.up
+        surface = Observations(index.astype(np.int64), uv, xc,
+                               np.ascontiguousarray(smoothed[:, 0]),
+                               sample_bilinear(image, uv).astype(np.float32),
+                               np.full(len(index), number, np.int64),
+                               np.tile(up, (len(index), 1)), smoothed)
+        if self.tracks is None or scales is None:
+            return surface
+        return Observations.concat([surface, self._at_tracks(stem, view, image, ranges, edges,
+                                                             scales, number, up)])
+
+    def _at_tracks(self, stem: str, view: View, image: np.ndarray, ranges: np.ndarray,
+                   edges: np.ndarray, scales: Sequence[np.ndarray], number: int,
+                   up: np.ndarray) -> Observations:
+        """The scoring rows of one image: its tracks' fit part where the range and every
+        candidate normal are known, off depth edges (as the surface points)."""
+        obs = self.tracks.in_image(self.names.get(stem, stem), "fit")
+        uv = self.tracks.uv[obs]
+        h, w = ranges.shape
+        col = np.clip(np.floor(uv[:, 0]).astype(np.int64), 0, w - 1)
+        row = np.clip(np.floor(uv[:, 1]).astype(np.int64), 0, h - 1)
+        d = sample_bilinear(ranges, uv)  # NaN next to an unknown range
+        normals = np.stack([n[row, col] for n in scales], axis=1)
+        keep = (d > 0) & ~edges[row, col] & np.isfinite(normals).all(axis=(1, 2))
+        rays = np.column_stack([view.camera.cam_from_img(uv[keep]), np.ones(int(keep.sum()))])
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        normals = normals[keep]
+        n = int(keep.sum())
+        return Observations(len(self.points) + self.tracks.point[obs[keep]], uv[keep],
+                            d[keep, None] * rays, np.ascontiguousarray(normals[:, 0]),
+                            sample_bilinear(image, uv[keep]).astype(np.float32),
+                            np.full(n, number, np.int64), np.tile(up, (n, 1)), normals,
+                            scoring=np.ones(n, bool))
 
 
 def survey_up(views: Sequence[View]) -> np.ndarray:
@@ -1173,9 +1234,12 @@ def fit_multiview(obs: Observations, height: int, width: int, *, rig: Rig | None
     normal_smoothing : float, optional
         The normals' smoothing, one of :data:`NORMAL_SCALES`. By default, with observations
         that carry them (:attr:`Observations.smoothed`), the one whose normals make the
-        views agree best on the search points (each with its own rig search: the rig's
-        offset trades against the normals' tilts), from the finest up until the agreement
-        gets worse; else :data:`NORMAL_SMOOTHING`, the normals ``nc``.
+        views agree best (each with its own rig search: the rig's offset trades against the
+        normals' tilts), from the finest up until the agreement gets worse: on the scoring
+        rows (:attr:`Observations.scoring`, SfM tracks; the inconsistency index of their
+        corrected values) when they hold :data:`MIN_SCORING_TRACKS` tracks seen twice, else
+        on the search points (robust scale); else :data:`NORMAL_SMOOTHING`, the normals
+        ``nc``. Scoring rows are never fitted.
 
     Returns
     -------
@@ -1210,6 +1274,8 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
         if not (math.isfinite(value) and value >= 0):
             raise SeacolourError(f"{name} must be a finite number >= 0, got {value!r}")
     scales = _normal_candidates(obs, normal_smoothing)
+    scoring = _scoring_tracks(obs.take(obs.scoring)) if len(scales) > 1 else None
+    obs = obs.take(~obs.scoring)
     if len(obs):
         # Grazing views: the normal's error is multiplied there (and the pixel's footprint
         # smears over the surface). Left out by every candidate's normals, so that they
@@ -1246,8 +1312,8 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
                     0.0, hi, 12)
         return out
 
-    # The rig search's model (strobes, cos^p) scores the candidate normals; sunlight
-    # alone, its own.
+    # The rig search's model (strobes, cos^p) scores the candidate normals (on the
+    # tracks, or the search points); sunlight alone, its own.
     plain = (_Spec(strobes=True, p=p) if lighting != "sun"
              else _Spec(strobes=False, ambient=True, gains=True, p=p))
     first_back, last_rig = None, None
@@ -1273,15 +1339,21 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
             light = se.light(found)
         score = float("nan")
         if len(scales) > 1:
-            score = float(np.mean([math.log(max(_solve_channel(
-                se, se.intensity[:, ch], light, first_back[ch], kappa, quick,
-                spec=plain).scale, 1e-12)) for ch in range(3)]))
+            fits = [_solve_channel(se, se.intensity[:, ch], light, first_back[ch], kappa,
+                                   quick, spec=plain) for ch in range(3)]
+            if scoring is not None:
+                tracked = _Problem(scoring.with_normals(k), height, width, (gx, gy), 0.0)
+                score = math.log(max(_tracks_index(tracked, tracked.light(found), fits,
+                                                   first_back, kappa, plain, se.view_ids),
+                                     1e-12))
+            else:
+                score = float(np.mean([math.log(max(f.scale, 1e-12)) for f in fits]))
         return pr, se, found, score
 
     notes: dict = {}
     prob, search, rig, chosen_scale, tried = _choose_normals(searched, obs, scales)
     if len(tried) > 1:
-        notes.update(_normals_notes(chosen_scale, tried))
+        notes.update(_normals_notes(chosen_scale, tried, scoring))
     fitted_rig = bool(fit_rig and lighting != "sun")
 
     def fit_with(chosen: str):
@@ -1343,6 +1415,71 @@ def _normal_candidates(obs: Observations, normal_smoothing: float | None) -> lis
     return [NORMAL_SCALES.index(normal_smoothing)]
 
 
+MIN_SCORING_TRACKS = 100
+"""Fewest SfM tracks seen in two or more images (their fit part) on which the normals are
+chosen; with fewer, the views' robust disagreement on the fit's own points chooses."""
+
+
+def _scoring_tracks(rows: Observations) -> Observations | None:
+    """The scoring rows of tracks seen in two or more views, or None with fewer than
+    :data:`MIN_SCORING_TRACKS` such tracks (or no smoothed normals)."""
+    if rows.smoothed is None or not len(rows):
+        return None
+    seen = np.bincount(rows.point)[rows.point]
+    rows = rows.take(seen >= 2)
+    return rows if len(np.unique(rows.point)) >= MIN_SCORING_TRACKS else None
+
+
+def _tracks_index(prob: _Problem, light, fits: list[_ChannelFit], back: np.ndarray,
+                  kappa: float, spec: _Spec, fitted_views: np.ndarray) -> float:
+    """The inconsistency index (:func:`seacolour.pointstats.inconsistency_index`, mean of
+    the channels) of the reflectances that ``fits`` give the rows of ``prob``, as the
+    correction computes them (every view, grazing ones too): the mean within-track
+    variance over the total variance, on correspondences the fit did not see. NaN when
+    it cannot be scored. ``fitted_views``: the view ids the fits' per-view terms belong to."""
+    w, along, r = light
+    where = np.searchsorted(fitted_views, prob.view_ids)
+    where = np.clip(where, 0, max(len(fitted_views) - 1, 0))
+    known = (fitted_views[where] == prob.view_ids) if len(fitted_views) else np.zeros(
+        prob.n_views, bool)
+    reflectance = np.empty((len(prob.d), 3))
+    for ch, f in enumerate(fits):
+        total = np.zeros(len(prob.d))
+        if spec.strobes:
+            if spec.beam:
+                beam = np.exp(np.einsum("smj,j->sm", _beam_basis(along, BEAM_KNOTS),
+                                        f.profile)) * (along > 0)
+            else:
+                beam = np.where(along > 0, np.maximum(along, 0.0) ** spec.p, 0.0)
+            power = np.exp(f.log_power)[:, None]
+            total += (power * beam * w * np.exp(-f.b * r)).sum(axis=0)
+        # views the fit did not see: no gain (their mean), the ambient strengths' median
+        gam = np.where(known, 0.0 if f.gamma is None else f.gamma[where], 0.0)
+        if spec.ambient:
+            strength = np.median(f.ambient) if f.ambient is not None else 1.0
+            amb = np.where(known, strength if f.ambient is None else f.ambient[where],
+                           strength)
+            total += amb[prob.view] * prob.ambient
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            gain = total * np.exp(prob.phi @ f.alpha - f.b * prob.d + gam[prob.view])
+            signal = prob.intensity[:, ch] - back[ch] * (1.0 - np.exp(-kappa * prob.d))
+            reflectance[:, ch] = np.where(gain > 0, signal / gain, np.nan)
+    good = np.isfinite(reflectance).all(axis=1)
+    point = prob.point[good]
+    n = prob.n_points
+    values = reflectance[good]
+    stats = PointStats(np.bincount(point, minlength=n),
+                       np.stack([np.bincount(point, values[:, c], minlength=n)
+                                 for c in range(3)], axis=1),
+                       np.stack([np.bincount(point, values[:, c] ** 2, minlength=n)
+                                 for c in range(3)], axis=1))
+    try:
+        index, kept = inconsistency_index(stats, min_views=2)
+    except SeacolourError:
+        return float("nan")
+    return index["mean"] if kept >= MIN_SCORING_TRACKS else float("nan")
+
+
 def _choose_normals(searched, obs: Observations, scales: list[int]):
     """The candidate normals whose views agree best, from the finest up until the
     agreement gets worse (it falls while smoothing removes the mesh's noise, then rises as
@@ -1366,12 +1503,16 @@ NOISY_NORMALS_GAIN = 0.02
 mesh's normals are called noisy (a warning); a smaller gain is said to be weak evidence."""
 
 
-def _normals_notes(share: float, tried: dict[float, float]) -> dict[str, str]:
+def _normals_notes(share: float, tried: dict[float, float],
+                   scoring: Observations | None = None) -> dict[str, str]:
     """The fit's notes on its choice of normals: ``normals``, and ``normals_warning`` when
-    the coarsest won by more than :data:`NOISY_NORMALS_GAIN`."""
+    the coarsest won by more than :data:`NOISY_NORMALS_GAIN`; ``scoring``: the tracks that
+    scored them (else the fit's own points did)."""
+    what = ("disagreement" if scoring is None else
+            f"inconsistency on {len(np.unique(scoring.point))} SfM tracks")
     text = (f"smoothed over {share:.0%} of the image's side, where the views agree best "
-            "(disagreement " + ", ".join(f"{math.exp(v):.4f} at {s:.0%}"
-                                         for s, v in tried.items()) + ")")
+            f"({what} " + ", ".join(f"{math.exp(v):.4f} at {s:.0%}"
+                                    for s, v in tried.items()) + ")")
     if share != NORMAL_SCALES[-1]:
         return {"normals": text}
     gain = 1.0 - math.exp(tried[share] - tried[NORMAL_SCALES[0]])

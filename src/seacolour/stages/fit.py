@@ -224,7 +224,7 @@ def _fit_locked(found: Survey, path: Path, mode: str, fitting: FitOptions,
     wants_mv = any(MODES[m].needs_geometry for m in _fitted_for(mode, not_applicable))
     wants_fit = any(MODES[m].needs_fit or MODES[m].needs_ranges
                     for m in _fitted_for(mode, not_applicable))
-    surface = _surface_observer(found, seed) if wants_mv else None
+    surface = _surface_observer(found, seed, tracks) if wants_mv else None
     # Not read for the exposure (it came from EXIF): the attenuation's track samples ride
     # along the statistics pass instead of a read of their own.
     riding = (_TrackObserver(tracks, {item.stem: item.image.name for item in items}, size)
@@ -690,11 +690,13 @@ def _rig(rig):
     return rig if rig is None or isinstance(rig, Rig) else read_rig(rig)
 
 
-def _surface_observer(found: Survey, seed: int):
-    """The sampler of surface points that the multiview calibration's pass uses."""
+def _surface_observer(found: Survey, seed: int, tracks: Tracks | None):
+    """The sampler of surface points that the multiview calibration's pass uses, and of
+    the tracks' fit part that chooses its normals (:class:`SurfaceObserver`)."""
     if found.sfm is None or found.mesh is None:
         raise SurveyError(f"{found.root}: mode 'multiview' needs the SfM model (sfm/) and a "
                           "mesh (mesh.ply) to match surface points across images")
     views = read_model(found.sfm)
     check_camera_sizes(views, {item.stem: item.image for item in found.items}, found.sfm)
-    return SurfaceObserver.of(*read_mesh(found.mesh), views, seed=seed)
+    return SurfaceObserver.of(*read_mesh(found.mesh), views, seed=seed, tracks=tracks,
+                              names={item.stem: item.image.name for item in found.items})
