@@ -63,8 +63,9 @@ correspondences the fit does not use, the survey's SfM tracks: each candidate, w
 own rig, corrects the tracks' observations as the correction would (grazing views too),
 and the lowest inconsistency index wins (the variance of a track's views over the total,
 as :mod:`seacolour.evaluate` and ``--mode auto`` score; the fit's robust scale on its own
-points preferred 4% where 16% scored 0.039 against 0.061 on a 3 cm-noisy mesh, because it
-discounts the few grazing views that a noisy normal ruins). Without tracks the robust scale
+points chose 4% on a simulated 3 cm-noisy mesh, where the tracks' 16% corrects it to a mesh
+index of 0.039 against 0.061, because it discounts the few grazing views that a noisy
+normal ruins). Without tracks the robust scale
 on the fit's points decides. The global colour balance is then grey world on the fitted
 reflectances (target mean and standard deviation, Eq. 13-14), the only place the grey-world
 assumption remains.
