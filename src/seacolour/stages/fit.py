@@ -690,7 +690,7 @@ def _rig(rig):
     return rig if rig is None or isinstance(rig, Rig) else read_rig(rig)
 
 
-def _surface_observer(found: Survey, seed: int, tracks: Tracks | None):
+def _surface_observer(found: Survey, seed: int, tracks: Tracks | None = None):
     """The sampler of surface points that the multiview calibration's pass uses, and of
     the tracks' fit part that chooses its normals (:class:`SurfaceObserver`)."""
     if found.sfm is None or found.mesh is None:
