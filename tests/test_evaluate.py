@@ -255,6 +255,28 @@ def test_point_stats_add_up_and_give_per_point_variance():
         a.add(np.array([0]), np.zeros((1, 2)))
 
 
+def test_point_stats_of_rows_equal_the_images_added_one_by_one():
+    """Rows in any order, a point many times: the same sums as one add per image."""
+    rng = np.random.default_rng(0)
+    by_image = PointStats.zeros(5)
+    points, values = [], []
+    for _ in range(4):
+        seen = rng.choice(5, 3, replace=False)
+        sampled = rng.uniform(0, 1, (3, 3))
+        by_image.add(seen, sampled)
+        points.append(seen)
+        values.append(sampled)
+    order = rng.permutation(12)
+    rows = PointStats.of_rows(np.concatenate(points)[order], np.concatenate(values)[order], 5)
+    np.testing.assert_array_equal(rows.count, by_image.count)
+    np.testing.assert_allclose(rows.sum, by_image.sum)
+    np.testing.assert_allclose(rows.sumsq, by_image.sumsq)
+    with pytest.raises(ValueError, match=r"index must lie in 0 \.\. 4"):
+        PointStats.of_rows(np.array([5]), np.zeros((1, 3)), 5)
+    with pytest.raises(ValueError, match=r"samples must have shape \(2, C\), got \(3,\)"):
+        PointStats.of_rows(np.array([0, 1]), np.zeros(3), 5)
+
+
 def test_backprojection_agrees_with_the_mesh_path(scene, mesh_points):
     maps = dict(zip((v.name for v in scene.views), scene.ranges, strict=True))
     points, _ = backproject_points(scene.views, lambda v: maps[v.name], 4000, 5)

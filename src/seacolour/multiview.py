@@ -63,10 +63,10 @@ correspondences the fit does not use, the survey's SfM tracks: each candidate, w
 own rig, corrects the tracks' observations as the correction would (grazing views too),
 and the lowest inconsistency index wins (the variance of a track's views over the total,
 as :mod:`seacolour.evaluate` and ``--mode auto`` score; the fit's robust scale on its own
-points chose 4% on a simulated 3 cm-noisy mesh, where the tracks' 16% corrects it to a mesh
-index of 0.039 against 0.061, because it discounts the few grazing views that a noisy
-normal ruins). Without tracks the robust scale
-on the fit's points decides. The global colour balance is then grey world on the fitted
+points chose 4% on a simulated 3 cm-noisy mesh, where the tracks' 16% corrects it to a
+mesh index of 0.039 against 0.061, because it discounts the few grazing views that a noisy
+normal ruins). Without tracks the robust scale on the fit's points decides. The global
+colour balance is then grey world on the fitted
 reflectances (target mean and standard deviation, Eq. 13-14), the only place the grey-world
 assumption remains.
 
@@ -138,10 +138,10 @@ before it chose."""
 NORMAL_SCALES = (NORMAL_SMOOTHING, 0.02, 0.04, 0.08, 0.16)
 """The normal smoothings (shares of the image's longer side) :func:`fit_multiview` chooses
 from: the one whose normals make the views agree best on the survey's SfM tracks (else on
-the fit's own points). A mesh is only
-as good as its reconstruction: noisy (a few cm of height noise over a few dm) its normals
-tilt by tens of degrees and the Lambertian term adds that noise to every correction, while a
-sharp mesh's boulders lose their shading when smoothed. Which applies is measured on the
+the fit's own points). A mesh is only as good as its reconstruction: noisy (a few cm of
+height noise over a few dm) its normals tilt by tens of degrees and the Lambertian term
+adds that noise to every correction, while a sharp mesh's boulders lose their shading when
+smoothed. Which applies is measured on the
 correspondences, not assumed."""
 
 BEAM_KNOTS = np.arange(0.0, 81.0, 10.0)
@@ -1466,14 +1466,7 @@ def _tracks_index(prob: _Problem, light, fits: list[_ChannelFit], back: np.ndarr
             signal = prob.intensity[:, ch] - back[ch] * (1.0 - np.exp(-kappa * prob.d))
             reflectance[:, ch] = np.where(gain > 0, signal / gain, np.nan)
     good = np.isfinite(reflectance).all(axis=1)
-    point = prob.point[good]
-    n = prob.n_points
-    values = reflectance[good]
-    stats = PointStats(np.bincount(point, minlength=n),
-                       np.stack([np.bincount(point, values[:, c], minlength=n)
-                                 for c in range(3)], axis=1),
-                       np.stack([np.bincount(point, values[:, c] ** 2, minlength=n)
-                                 for c in range(3)], axis=1))
+    stats = PointStats.of_rows(prob.point[good], reflectance[good], prob.n_points)
     try:
         index, kept = inconsistency_index(stats, min_views=2)
     except SeacolourError:

@@ -69,6 +69,40 @@ class PointStats:
         return cls(np.zeros(n_points, np.int64), np.zeros((n_points, channels)),
                    np.zeros((n_points, channels)))
 
+    @classmethod
+    def of_rows(cls, index: np.ndarray, samples: np.ndarray, n_points: int) -> PointStats:
+        """The statistics of samples given a row each, a point seen many times in any order
+        (where :meth:`add` takes one image's points, each once).
+
+        Parameters
+        ----------
+        index : numpy.ndarray
+            ``(K,)`` point of each row, in ``0 .. n_points - 1``.
+        samples : numpy.ndarray
+            ``(K, C)`` values.
+        n_points : int
+
+        Examples
+        --------
+        >>> stats = PointStats.of_rows(np.array([0, 1, 0]), np.array([[1.0], [5.0], [3.0]]), 2)
+        >>> stats.count.tolist(), stats.mean().ravel().tolist()
+        ([2, 1], [2.0, 5.0])
+        """
+        index = np.asarray(index, dtype=np.int64)
+        samples = np.asarray(samples, dtype=np.float64)
+        if samples.ndim != 2 or len(samples) != len(index):
+            raise SeacolourError(f"samples must have shape ({len(index)}, C), got "
+                                 f"{samples.shape}")
+        if len(index) and (index.min() < 0 or index.max() >= n_points):
+            raise SeacolourError(f"index must lie in 0 .. {n_points - 1}")
+
+        def sums(values: np.ndarray) -> np.ndarray:
+            return np.stack([np.bincount(index, values[:, c], minlength=n_points)
+                             for c in range(values.shape[1])], axis=1).reshape(n_points, -1)
+
+        return cls(np.bincount(index, minlength=n_points), sums(samples),
+                   sums(samples * samples))
+
     def __len__(self) -> int:
         return len(self.count)
 
