@@ -6,6 +6,8 @@ checked against the value it was made with): a ring-shaped reflector beam that i
 a per-view strength, an auto-exposure gain per view, and marine-snow specks.
 """
 
+import re
+
 import numpy as np
 import pytest
 
@@ -251,3 +253,25 @@ def test_no_halo_where_the_mesh_silhouette_is_off(rig, monkeypatch):
     inner = np.zeros((h, w), bool)
     inner[25:35, 38:44] = True
     np.testing.assert_allclose(fixed[inner], 0.3, rtol=1e-3)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("ambient", "seed", "kept"), [(AMBIENT, 4, True),
+                                                       (np.zeros(3), 1, False)])
+def test_auto_decides_ambient_light_on_the_sfm_tracks(rig, ambient, seed, kept):
+    """With scoring rows (SfM tracks, never fitted) the ambient term stays where the tracks'
+    inconsistency, once corrected, falls by 3% with it, and goes where it does not; the
+    note gives both numbers."""
+    from dataclasses import replace
+
+    obs, _, _, _ = field_observations(rig, ambient=ambient, gains=False, n_points=2000,
+                                      seed=seed, **COS2)
+    tracked = replace(obs, scoring=obs.point % 4 == 0)
+    fit = fit_multiview(tracked, H, W, rig=rig, grid=(8, 6), lighting="auto")
+    assert fit.lighting == ("both" if kept else "strobes"), fit.notes
+    note = fit.notes["lighting"]
+    n = len(np.unique(obs.point[tracked.scoring]))
+    assert f"inconsistency on {n} SfM tracks " in note and " without it, " in note, note
+    without, with_it = (float(v) for v in re.findall(r"(\d\.\d{4}) with", note.replace(
+        " without it, ", " with ")))
+    assert (with_it <= 0.97 * without) == kept, (with_it, without)

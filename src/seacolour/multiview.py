@@ -1275,7 +1275,7 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
         if not (math.isfinite(value) and value >= 0):
             raise SeacolourError(f"{name} must be a finite number >= 0, got {value!r}")
     scales = _normal_candidates(obs, normal_smoothing)
-    scoring = _scoring_tracks(obs.take(obs.scoring)) if len(scales) > 1 else None
+    scoring = _scoring_tracks(obs.take(obs.scoring))
     obs = obs.take(~obs.scoring)
     if len(obs):
         # Grazing views: the normal's error is multiplied there (and the pixel's footprint
@@ -1319,6 +1319,15 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
              else _Spec(strobes=False, ambient=True, gains=True, p=p))
     first_back, last_rig = None, None
 
+    def tracks_index(k: int | None, rig: Rig, fits, back, spec: _Spec, views) -> float:
+        """The scoring tracks' inconsistency corrected by ``fits`` with the normals of
+        candidate ``k`` (None: ``nc``); NaN without tracks."""
+        if scoring is None:
+            return float("nan")
+        rows = scoring if k is None or scoring.smoothed is None else scoring.with_normals(k)
+        tracked = _Problem(rows, height, width, (gx, gy), 0.0)
+        return _tracks_index(tracked, tracked.light(rig), fits, back, kappa, spec, views)
+
     def searched(k: int | None) -> tuple[_Problem, _Problem, Rig, float]:
         """The problem with the normals of candidate ``k`` (None: ``nc``), its search
         points, its rig and the views' disagreement there (mean log robust scale)."""
@@ -1343,10 +1352,8 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
             fits = [_solve_channel(se, se.intensity[:, ch], light, first_back[ch], kappa,
                                    quick, spec=plain) for ch in range(3)]
             if scoring is not None:
-                tracked = _Problem(scoring.with_normals(k), height, width, (gx, gy), 0.0)
-                score = math.log(max(_tracks_index(tracked, tracked.light(found), fits,
-                                                   first_back, kappa, plain, se.view_ids),
-                                     1e-12))
+                score = math.log(max(tracks_index(k, found, fits, first_back, plain,
+                                                  se.view_ids), 1e-12))
             else:
                 score = float(np.mean([math.log(max(f.scale, 1e-12)) for f in fits]))
         return pr, se, found, score
@@ -1380,22 +1387,34 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
         else:
             # The ambient term can take a part of the strobes' light (its per-view strength
             # follows the altitude as they do): it stays only where it has a share and
-            # explains what the strobes alone do not (a lower disagreement across views).
+            # explains what the strobes alone do not, by NEGLIGIBLE_SHARE: on the SfM
+            # tracks (their inconsistency once corrected, as the normals are chosen), else
+            # by a lower disagreement across views on the fit's points.
             strobes_only = fit_with("strobes")
             alone = np.array([f.scale for f in strobes_only[2]])
-            gain = 1.0 - both / np.maximum(alone, 1e-12)
-            if shares.max() < NEGLIGIBLE_SHARE or gain.max() < NEGLIGIBLE_SHARE:
+            k = NORMAL_SCALES.index(chosen_scale) if scales else None
+            on_tracks = (tracks_index(k, rig, fits, back, spec, prob.view_ids),
+                         tracks_index(k, rig, strobes_only[2], strobes_only[1],
+                                      strobes_only[0], prob.view_ids))
+            if all(math.isfinite(v) and v > 0 for v in on_tracks):
+                tracked = 1.0 - on_tracks[0] / on_tracks[1]
+                evidence = (f"inconsistency on {len(np.unique(scoring.point))} SfM tracks "
+                            f"{on_tracks[1]:.4f} without it, {on_tracks[0]:.4f} with it "
+                            f"({-tracked:+.1%})")
+                explains = tracked >= NEGLIGIBLE_SHARE
+            else:
+                gain = 1.0 - both / np.maximum(alone, 1e-12)
+                evidence = f"disagreement across views lower by {_shares(gain)} with it"
+                explains = gain.max() >= NEGLIGIBLE_SHARE
+            if shares.max() < NEGLIGIBLE_SHARE or not explains:
                 notes["lighting"] = (f"auto: strobes only; ambient light's median share of "
-                                     f"the light R/G/B {_shares(shares)}, disagreement "
-                                     f"across views lower by {_shares(gain)} with it "
-                                     f"(dropped where either is below {NEGLIGIBLE_SHARE:.0%} "
-                                     "in every channel)")
+                                     f"the light R/G/B {_shares(shares)}, {evidence} "
+                                     f"(dropped unless both gain {NEGLIGIBLE_SHARE:.0%})")
                 chosen = "strobes"
                 spec, back, fits = strobes_only
             else:
                 notes["lighting"] = (f"auto: strobes and ambient light; ambient share R/G/B "
-                                     f"{_shares(shares)}, disagreement across views lower by "
-                                     f"{_shares(gain)} with it")
+                                     f"{_shares(shares)}, {evidence}")
     return replace(_assemble(prob, fits, height, width, back, kappa, rig, fitted_rig, chosen,
                              spec, stems, notes, len(obs)),
                    normal_smoothing=chosen_scale)
@@ -1423,8 +1442,8 @@ chosen; with fewer, the views' robust disagreement on the fit's own points choos
 
 def _scoring_tracks(rows: Observations) -> Observations | None:
     """The scoring rows of tracks seen in two or more views, or None with fewer than
-    :data:`MIN_SCORING_TRACKS` such tracks (or no smoothed normals)."""
-    if rows.smoothed is None or not len(rows):
+    :data:`MIN_SCORING_TRACKS` such tracks."""
+    if not len(rows):
         return None
     seen = np.bincount(rows.point)[rows.point]
     rows = rows.take(seen >= 2)
