@@ -1414,7 +1414,9 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
                 spec, back, fits = strobes_only
             else:
                 notes["lighting"] = (f"auto: strobes and ambient light; ambient share R/G/B "
-                                     f"{_shares(shares)}, {evidence}")
+                                     f"{_shares(shares)}, {evidence}; the share bounds the "
+                                     "sunlight from above: a smooth term from above also "
+                                     "takes light that the strobes' model misses")
     return replace(_assemble(prob, fits, height, width, back, kappa, rig, fitted_rig, chosen,
                              spec, stems, notes, len(obs)),
                    normal_smoothing=chosen_scale)
