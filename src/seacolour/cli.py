@@ -726,7 +726,8 @@ LightingChoice = enum.Enum("LightingChoice", {v: v for v in LIGHTINGS}, type=str
 Lighting = Annotated[LightingChoice, typer.Option(
     help="Mode multiview: the light in the images: strobes (camera strobes), sun (ambient "
          "sunlight, no strobes), both, or auto (fit both and drop a term whose share of the "
-         "light is negligible; the reason is recorded in the model).")]
+         "light is negligible, or ambient light that does not make the SfM tracks agree "
+         "3% better; the numbers are recorded in the model).")]
 
 
 @app.command()
