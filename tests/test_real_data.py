@@ -70,6 +70,10 @@ def test_whitepoint_sfm_then_run_with_defaults(tmp_path):
     assert model.exposure.lighting_evidence in ("none", "unclear"), model.exposure.fall_off
     assert "+/-" in notes and "fits sunlight only" in notes
     assert "auto-exposure?" not in notes
+    # multiview's normals: their smoothing chosen on the fit part of the SfM tracks (the
+    # held-out part scored the modes above), every candidate's number in the note
+    normals = model.multiview.notes["normals"]
+    assert "SfM tracks" in normals and " at 1%, " in normals, normals
     # the paper's b: the tracks' and grey world's, combined by their errors (which the model
     # records); a channel where the tracks weigh less than half is named in the notes, and
     # so is one that neither pins
