@@ -273,8 +273,13 @@ def test_point_stats_of_rows_equal_the_images_added_one_by_one():
     np.testing.assert_allclose(rows.sumsq, by_image.sumsq)
     with pytest.raises(ValueError, match=r"index must lie in 0 \.\. 4"):
         PointStats.of_rows(np.array([5]), np.zeros((1, 3)), 5)
-    with pytest.raises(ValueError, match=r"samples must have shape \(2, C\), got \(3,\)"):
+    with pytest.raises(ValueError, match=r"samples must have shape \(2, C\) with C >= 1, "
+                                         r"got \(3,\)"):
         PointStats.of_rows(np.array([0, 1]), np.zeros(3), 5)
+    with pytest.raises(ValueError, match=r"index must be 1-D, got shape \(1, 1\)"):
+        PointStats.of_rows(np.array([[0]]), np.zeros((1, 3)), 5)
+    with pytest.raises(ValueError, match="n_points must be a non-negative integer, got -1"):
+        PointStats.of_rows(np.array([0]), np.zeros((1, 3)), -1)
 
 
 def test_backprojection_agrees_with_the_mesh_path(scene, mesh_points):

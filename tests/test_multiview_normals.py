@@ -107,7 +107,7 @@ def test_a_coarsest_choice_by_a_hair_is_no_warning():
     assert hair["normals"].endswith("; the coarsest tried, by 0.2% only: weak evidence of "
                                     "a noisy mesh")
     noisy = _normals_notes(0.16, tried(0.098, 0.095, 0.093, 0.092, 0.090))
-    assert "(8.2% less disagreement than the finest)" in noisy["normals_warning"]
+    assert "(the views agree 8.2% better than with the finest)" in noisy["normals_warning"]
     assert _normals_notes(0.04, dict(list(tried(0.098, 0.095, 0.093, 0.094, 0.1).items())[
         :4])) == {"normals": (
             "smoothed over 4% of the image's side, where the views agree best (disagreement "
@@ -285,9 +285,8 @@ def test_the_observer_samples_the_tracks_where_the_correction_would(sim_survey):
     survey = discover_survey(sim_survey.survey)
     views = read_model(survey.sfm)
     tracks = read_tracks(survey.sfm)
-    names = {item.stem: item.image.name for item in survey.items}
     observer = SurfaceObserver.of(*read_mesh(survey.mesh), views, n_points=4000,
-                                  tracks=tracks, names=names)
+                                  tracks=tracks)
     item = survey.items[3]
     ranges = read_range(item.range)
     obs = observer(item.stem, read_image(item.image), ranges)
@@ -307,3 +306,33 @@ def test_the_observer_samples_the_tracks_where_the_correction_would(sim_survey):
     # without tracks: the surface points only
     plain = SurfaceObserver.of(*read_mesh(survey.mesh), views, n_points=4000)
     assert not plain(item.stem, read_image(item.image), ranges).scoring.any()
+
+
+def test_a_track_score_that_cannot_be_had_leaves_every_candidate_to_the_points(
+        observed, rig, monkeypatch):
+    """A NaN on the tracks (too few of them with two usable views, or no spread) does not
+    stop the search at the finest: the fit's points score every candidate instead."""
+    import seacolour.multiview as mv
+
+    obs, world = observed
+    rng = np.random.default_rng(5)
+    k = len(NORMAL_SCALES)
+    noisy = _candidates(obs, [world + rng.normal(0, e, world.shape)
+                              for e in (0.35, 0.15, 0.02, *[0.1] * (k - 3))])
+    tracked = replace(noisy, scoring=_scoring(obs))
+    monkeypatch.setattr(mv, "_tracks_index", lambda *args: float("nan"))
+    fit = _fit(tracked, rig)
+    assert fit.normal_smoothing == NORMAL_SCALES[2], fit.notes
+    assert "(disagreement " in fit.notes["normals"] and "nan" not in fit.notes["normals"]
+
+
+def test_the_tracks_noisy_mesh_warning_compares_in_scale():
+    """The tracks' index is a variance ratio: an 8% lower index is a 4% better agreement."""
+    from seacolour.multiview import _normals_notes
+
+    tracks = Observations(np.arange(3), np.zeros((3, 2)), np.ones((3, 3)), np.ones((3, 3)),
+                          np.ones((3, 3), np.float32))
+    tried = dict(zip(NORMAL_SCALES, np.log([0.10, 0.099, 0.098, 0.095, 0.092]), strict=True))
+    notes = _normals_notes(NORMAL_SCALES[-1], tried, tracks)
+    assert "(the views agree 4.1% better than with the finest)" in notes["normals_warning"]
+    assert "(inconsistency on 3 SfM tracks 0.1000 at 1%, " in notes["normals"]

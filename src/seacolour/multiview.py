@@ -167,9 +167,11 @@ LIGHTINGS = ("auto", "strobes", "sun", "both")
 NEGLIGIBLE_SHARE = 0.03
 """``lighting="auto"``: the strobes are dropped where they give less than this share of the
 light at the median observation in every channel; the ambient term where its share is below
-it in every channel, or where it lowers the disagreement across views by less than this
-fraction in every channel (it can take a part of the strobes' light, which it then does
-not explain better)."""
+it in every channel, or where it lowers the inconsistency index of the SfM tracks (scoring
+rows, corrected with and without it; the mean of the channels) by less than this fraction
+(it can take a part of the strobes' light, which it then does not explain better); without
+:data:`MIN_SCORING_TRACKS` tracks, where it lowers the disagreement across views on the
+fit's points by less than this fraction in every channel."""
 
 _GAIN_RIDGE = 1e-4  # weak pull of each log gain to 0 (views without overlap stay at 1)
 _AMBIENT_POOL = 0.05  # pull of each view's ambient strength to the survey's, per view's data
@@ -381,7 +383,7 @@ class Observations:
     Attributes
     ----------
     point : numpy.ndarray
-        ``(M,)`` int64 index of the surface point.
+        ``(M,)`` int64 index of the surface point (or of the track, for scoring rows).
     uv : numpy.ndarray
         ``(M, 2)`` pixel coordinates (pixel centres at ``j + 0.5``).
     xc : numpy.ndarray
@@ -474,10 +476,11 @@ class SurfaceObserver:
     the views (:attr:`Observations.view`); :attr:`up` is the survey's mean viewing
     direction reversed (world frame), the ambient light's "up".
 
-    With :attr:`tracks` (the survey's SfM tracks; :attr:`names` maps a stem to its image's
-    name in them), each image's observations also hold its tracks' fit part as scoring rows
-    (:attr:`Observations.scoring`, points numbered after the surface points): feature
-    matches that the mesh did not make, on which :func:`fit_multiview` chooses the normals.
+    With :attr:`tracks` (the SfM tracks of the same model as the views; an image's are
+    found by its view's name), each image's observations also hold its tracks' fit part as
+    scoring rows (:attr:`Observations.scoring`, points numbered after the surface points):
+    feature matches that the mesh did not make, on which :func:`fit_multiview` chooses the
+    normals and the lighting terms.
     """
 
     points: np.ndarray = field(repr=False)
@@ -488,12 +491,11 @@ class SurfaceObserver:
     stems: tuple[str, ...] = ()
     up: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]), repr=False)
     tracks: Tracks | None = field(default=None, repr=False)
-    names: dict[str, str] = field(default_factory=dict, repr=False)
 
     @classmethod
     def of(cls, vertices: np.ndarray, faces: np.ndarray, views: Sequence[View],
-           n_points: int = 20000, seed: int = 0, tracks: Tracks | None = None,
-           names: dict[str, str] | None = None) -> SurfaceObserver:
+           n_points: int = 20000, seed: int = 0, tracks: Tracks | None = None
+           ) -> SurfaceObserver:
         points, face = sample_surface_points(vertices, faces, n_points, seed)
         tri = vertices[faces[face]]
         normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -501,7 +503,7 @@ class SurfaceObserver:
         views = list(views)
         return cls(points, normals, {v.stem: v for v in views}, ViewCuller(points),
                    stems=tuple(sorted(v.stem for v in views)), up=survey_up(views),
-                   tracks=tracks, names=dict(names or {}))
+                   tracks=tracks)
 
     def __call__(self, stem: str, image: np.ndarray, ranges: np.ndarray | None
                  ) -> Observations:
@@ -540,15 +542,15 @@ class SurfaceObserver:
                                np.tile(up, (len(index), 1)), smoothed)
         if self.tracks is None or scales is None:
             return surface
-        return Observations.concat([surface, self._at_tracks(stem, view, image, ranges, edges,
+        return Observations.concat([surface, self._at_tracks(view, image, ranges, edges,
                                                              scales, number, up)])
 
-    def _at_tracks(self, stem: str, view: View, image: np.ndarray, ranges: np.ndarray,
+    def _at_tracks(self, view: View, image: np.ndarray, ranges: np.ndarray,
                    edges: np.ndarray, scales: Sequence[np.ndarray], number: int,
                    up: np.ndarray) -> Observations:
         """The scoring rows of one image: its tracks' fit part where the range and every
         candidate normal are known, off depth edges (as the surface points)."""
-        obs = self.tracks.in_image(self.names.get(stem, stem), "fit")
+        obs = self.tracks.in_image(view.name, "fit")
         uv = self.tracks.uv[obs]
         h, w = ranges.shape
         col = np.clip(np.floor(uv[:, 0]).astype(np.int64), 0, w - 1)
@@ -1223,7 +1225,8 @@ def fit_multiview(obs: Observations, height: int, width: int, *, rig: Rig | None
         IRLS / Gauss-Newton iterations of each solve.
     lighting : {"auto", "strobes", "sun", "both"}
         The light terms (module docstring); ``auto`` fits both and drops one whose share of
-        the light is below :data:`NEGLIGIBLE_SHARE` in every channel.
+        the light, or the ambient term whose gain in agreement across views, is below
+        :data:`NEGLIGIBLE_SHARE` (which says how each is measured).
     stems : sequence of str, optional
         Image stems of the view numbers in ``obs.view`` (:attr:`SurfaceObserver.stems`),
         under which the per-view terms are stored; default the numbers themselves.
@@ -1330,7 +1333,9 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
 
     def searched(k: int | None) -> tuple[_Problem, _Problem, Rig, float]:
         """The problem with the normals of candidate ``k`` (None: ``nc``), its search
-        points, its rig and the views' disagreement there (mean log robust scale)."""
+        points, its rig and the views' disagreement: ``{"tracks": log of the tracks'
+        inconsistency index, "points": mean log robust scale on the search points}``
+        (NaN where not scored)."""
         nonlocal first_back, last_rig
         pr = _Problem(obs if k is None else obs.with_normals(k), height, width, (gx, gy),
                       smoothness)
@@ -1347,21 +1352,21 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
                                 offset_bounds, tilt_bounds, rounds=1 if last_rig else 2)
             last_rig = found
             light = se.light(found)
-        score = float("nan")
+        score = {"tracks": float("nan"), "points": float("nan")}
         if len(scales) > 1:
             fits = [_solve_channel(se, se.intensity[:, ch], light, first_back[ch], kappa,
                                    quick, spec=plain) for ch in range(3)]
-            if scoring is not None:
-                score = math.log(max(tracks_index(k, found, fits, first_back, plain,
-                                                  se.view_ids), 1e-12))
-            else:
-                score = float(np.mean([math.log(max(f.scale, 1e-12)) for f in fits]))
+            score["points"] = float(np.mean([math.log(max(f.scale, 1e-12)) for f in fits]))
+            index = tracks_index(k, found, fits, first_back, plain, se.view_ids)
+            if math.isfinite(index) and index > 0:
+                score["tracks"] = math.log(index)
         return pr, se, found, score
 
     notes: dict = {}
-    prob, search, rig, chosen_scale, tried = _choose_normals(searched, obs, scales)
+    prob, search, rig, chosen_scale, tried, basis = _choose_normals(searched, scales)
     if len(tried) > 1:
-        notes.update(_normals_notes(chosen_scale, tried, scoring))
+        notes.update(_normals_notes(chosen_scale, tried,
+                                    scoring if basis == "tracks" else None))
     fitted_rig = bool(fit_rig and lighting != "sun")
 
     def fit_with(chosen: str):
@@ -1400,7 +1405,7 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
                 tracked = 1.0 - on_tracks[0] / on_tracks[1]
                 evidence = (f"inconsistency on {len(np.unique(scoring.point))} SfM tracks "
                             f"{on_tracks[1]:.4f} without it, {on_tracks[0]:.4f} with it "
-                            f"({-tracked:+.1%})")
+                            f"({-tracked:+.2%})")
                 explains = tracked >= NEGLIGIBLE_SHARE
             else:
                 gain = 1.0 - both / np.maximum(alone, 1e-12)
@@ -1438,8 +1443,9 @@ def _normal_candidates(obs: Observations, normal_smoothing: float | None) -> lis
 
 
 MIN_SCORING_TRACKS = 100
-"""Fewest SfM tracks seen in two or more images (their fit part) on which the normals are
-chosen; with fewer, the views' robust disagreement on the fit's own points chooses."""
+"""Fewest SfM tracks seen in two or more images (their fit part) on which the normals and
+``auto``'s ambient term are chosen; with fewer, the views' robust disagreement on the fit's
+own points decides."""
 
 
 def _scoring_tracks(rows: Observations) -> Observations | None:
@@ -1460,17 +1466,16 @@ def _tracks_index(prob: _Problem, light, fits: list[_ChannelFit], back: np.ndarr
     variance over the total variance, on correspondences the fit did not see. NaN when
     it cannot be scored. ``fitted_views``: the view ids the fits' per-view terms belong to."""
     w, along, r = light
-    where = np.searchsorted(fitted_views, prob.view_ids)
-    where = np.clip(where, 0, max(len(fitted_views) - 1, 0))
-    known = (fitted_views[where] == prob.view_ids) if len(fitted_views) else np.zeros(
-        prob.n_views, bool)
+    # both sorted and unique (np.unique): the fit's index of each scoring view, if it has it
+    where = np.clip(np.searchsorted(fitted_views, prob.view_ids), 0, len(fitted_views) - 1)
+    known = fitted_views[where] == prob.view_ids
+    basis = _beam_basis(along, BEAM_KNOTS) if spec.strobes and spec.beam else None
     reflectance = np.empty((len(prob.d), 3))
     for ch, f in enumerate(fits):
         total = np.zeros(len(prob.d))
         if spec.strobes:
             if spec.beam:
-                beam = np.exp(np.einsum("smj,j->sm", _beam_basis(along, BEAM_KNOTS),
-                                        f.profile)) * (along > 0)
+                beam = np.exp(np.einsum("smj,j->sm", basis, f.profile)) * (along > 0)
             else:
                 beam = np.where(along > 0, np.maximum(along, 0.0) ** spec.p, 0.0)
             power = np.exp(f.log_power)[:, None]
@@ -1495,27 +1500,37 @@ def _tracks_index(prob: _Problem, light, fits: list[_ChannelFit], back: np.ndarr
     return index["mean"] if kept >= MIN_SCORING_TRACKS else float("nan")
 
 
-def _choose_normals(searched, obs: Observations, scales: list[int]):
+def _choose_normals(searched, scales: list[int]):
     """The candidate normals whose views agree best, from the finest up until the
     agreement gets worse (it falls while smoothing removes the mesh's noise, then rises as
-    it removes real relief): ``(problem, search points, rig, share, {share: score})``."""
+    it removes real relief): ``(problem, search points, rig, share, {share: score}, basis)``.
+
+    ``basis`` is ``"tracks"`` while every candidate tried has a finite score on the SfM
+    tracks, else ``"points"`` (the robust scale on the fit's points) for all of them: the
+    candidates are never compared on mixed scores.
+    """
     if not scales:
         prob, search, rig, _ = searched(None)
-        return prob, search, rig, NORMAL_SMOOTHING, {}
-    best, tried = None, {}
+        return prob, search, rig, NORMAL_SMOOTHING, {}, "points"
+    found: dict[int, tuple] = {}
     for k in scales:
-        found = searched(k)
-        tried[NORMAL_SCALES[k]] = found[3]
-        if best is not None and not found[3] < best[1][3]:
+        found[k] = searched(k)
+        basis = ("tracks" if all(math.isfinite(f[3]["tracks"]) for f in found.values())
+                 else "points")
+        score = {j: f[3][basis] for j, f in found.items()}
+        best = min(score, key=score.get)  # the first of equals: a tie is no improvement
+        if best != k:
             break
-        best = (k, found)
-    k, (prob, search, rig, _) = best
-    return prob, search, rig, NORMAL_SCALES[k], tried
+    prob, search, rig, _ = found[best]
+    return (prob, search, rig, NORMAL_SCALES[best],
+            {NORMAL_SCALES[j]: v for j, v in score.items()}, basis)
 
 
 NOISY_NORMALS_GAIN = 0.02
-"""The views' agreement gained by the coarsest normals over the finest beyond which the
-mesh's normals are called noisy (a warning); a smaller gain is said to be weak evidence."""
+"""The views' agreement gained by the coarsest normals over the finest (in scale: the robust
+scale, or the square root of the tracks' inconsistency index, a variance ratio) beyond which
+the mesh's normals are called noisy (a warning); a smaller gain is said to be weak
+evidence."""
 
 
 def _normals_notes(share: float, tried: dict[float, float],
@@ -1530,14 +1545,16 @@ def _normals_notes(share: float, tried: dict[float, float],
                                     for s, v in tried.items()) + ")")
     if share != NORMAL_SCALES[-1]:
         return {"normals": text}
-    gain = 1.0 - math.exp(tried[share] - tried[NORMAL_SCALES[0]])
+    # the index is a variance ratio: its square root compares with a scale
+    power = 1.0 if scoring is None else 0.5
+    gain = 1.0 - math.exp(power * (tried[share] - tried[NORMAL_SCALES[0]]))
     if gain <= NOISY_NORMALS_GAIN:
         return {"normals": text + f"; the coarsest tried, by {gain:.1%} only: weak "
                                   "evidence of a noisy mesh"}
     warning = (f"the mesh's normals are noisy: the views agree best with them smoothed over "
-               f"{share:.0%} of the image's side, the coarsest tried ({gain:.1%} less "
-               "disagreement than the finest), so relief smaller than that is not shaded; "
-               "a denser or less noisy mesh would correct it")
+               f"{share:.0%} of the image's side, the coarsest tried (the views agree "
+               f"{gain:.1%} better than with the finest), so relief smaller than that is not "
+               "shaded; a denser or less noisy mesh would correct it")
     return {"normals": text + "; the coarsest tried", "normals_warning": warning}
 
 

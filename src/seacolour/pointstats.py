@@ -88,11 +88,16 @@ class PointStats:
         >>> stats.count.tolist(), stats.mean().ravel().tolist()
         ([2, 1], [2.0, 5.0])
         """
+        if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) \
+                or n_points < 0:
+            raise SeacolourError(f"n_points must be a non-negative integer, got {n_points!r}")
         index = np.asarray(index, dtype=np.int64)
         samples = np.asarray(samples, dtype=np.float64)
-        if samples.ndim != 2 or len(samples) != len(index):
-            raise SeacolourError(f"samples must have shape ({len(index)}, C), got "
-                                 f"{samples.shape}")
+        if index.ndim != 1:
+            raise SeacolourError(f"index must be 1-D, got shape {index.shape}")
+        if samples.ndim != 2 or len(samples) != len(index) or samples.shape[1] < 1:
+            raise SeacolourError(f"samples must have shape ({len(index)}, C) with C >= 1, "
+                                 f"got {samples.shape}")
         if len(index) and (index.min() < 0 or index.max() >= n_points):
             raise SeacolourError(f"index must lie in 0 .. {n_points - 1}")
 

@@ -698,5 +698,4 @@ def _surface_observer(found: Survey, seed: int, tracks: Tracks | None = None):
                           "mesh (mesh.ply) to match surface points across images")
     views = read_model(found.sfm)
     check_camera_sizes(views, {item.stem: item.image for item in found.items}, found.sfm)
-    return SurfaceObserver.of(*read_mesh(found.mesh), views, seed=seed, tracks=tracks,
-                              names={item.stem: item.image.name for item in found.items})
+    return SurfaceObserver.of(*read_mesh(found.mesh), views, seed=seed, tracks=tracks)
