@@ -70,6 +70,21 @@ def test_tracks_of_the_simulator_see_the_same_albedo(sim_survey):
     assert abs(held["mean"] - raw_index["mean"]) < 0.25 * raw_index["mean"]
 
 
+def test_a_model_that_names_images_by_their_path_still_finds_their_tracks(sim_survey):
+    """COLMAP models written elsewhere may name images ``left/img_0001.png``; the survey's
+    file is ``img_0001.png``: the tracks are found by the one model name with that file
+    name, and an ambiguous or unknown one finds none."""
+    tracks = read_tracks(sim_survey.survey / "sfm")
+    first = tracks.names[0]
+    moved = dataclasses.replace(tracks, names=tuple(f"left/{n}" for n in tracks.names))
+    np.testing.assert_array_equal(moved.in_image(first, "fit"), tracks.in_image(first, "fit"))
+    assert len(moved.in_image(first)) > 0 and moved.image_index(first) == 0
+    twice = dataclasses.replace(tracks, names=(f"left/{first}", f"right/{first}",
+                                               *tracks.names[2:]))
+    assert twice.image_index(first) is None and len(twice.in_image(first)) == 0
+    assert tracks.image_index("nothing.png") is None
+
+
 def test_a_constant_image_set_is_refused_not_scored_zero(sim_survey):
     tracks = read_tracks(sim_survey.survey / "sfm")
     flat = TrackSamples.zeros(tracks.n_points)

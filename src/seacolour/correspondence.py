@@ -22,6 +22,7 @@ This module judges an image set by what neither the correction nor the mesh made
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -99,13 +100,42 @@ class Tracks:
     def __len__(self) -> int:
         return len(self.point)
 
+    def image_index(self, name: str) -> int | None:
+        """The index into :attr:`names` of image ``name``, or None: its name in the model,
+        else the one model name with that file name (a model may name images by their
+        path, ``left/img_0001.png``, where the survey has the file, ``img_0001.png``).
+
+        Examples
+        --------
+        >>> tracks = Tracks(("left/a.png", "b.png"), np.zeros(0, np.int64),
+        ...                 np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0, bool))
+        >>> tracks.image_index("a.png"), tracks.image_index("b.png"), tracks.image_index("c")
+        (0, 1, None)
+        """
+        exact, by_file = self._name_index
+        if name in exact:
+            return exact[name]
+        found = by_file.get(name)
+        return found if found is not None and found >= 0 else None
+
+    @functools.cached_property
+    def _name_index(self) -> tuple[dict[str, int], dict[str, int]]:
+        """Model name -> index, and file name -> index (-1 where two share it): built once,
+        as every image of a survey looks its tracks up."""
+        exact = {name: k for k, name in enumerate(self.names)}
+        by_file: dict[str, int] = {}
+        for k, name in enumerate(self.names):
+            file = Path(name).name
+            by_file[file] = -1 if file in by_file else k
+        return exact, by_file
+
     def in_image(self, name: str, part: str = "all") -> np.ndarray:
-        """Indices of the observations in image ``name``; ``part`` is all, fit or held_out."""
+        """Indices of the observations in image ``name`` (:meth:`image_index`); ``part`` is
+        all, fit or held_out."""
         if part not in ("all", "fit", "held_out"):
             raise SeacolourError(f"part must be 'all', 'fit' or 'held_out', got {part!r}")
-        try:
-            index = self.names.index(name)
-        except ValueError:
+        index = self.image_index(name)
+        if index is None:
             return np.zeros(0, np.int64)
         mask = self.image == index
         if part != "all":

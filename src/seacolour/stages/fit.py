@@ -391,7 +391,7 @@ def _track_samples(found: Survey, tracks: Tracks, options: ImageOptions | None,
                    ) -> TrackSamples | None:
     """One read of the registered images for their tracks' samples (None: fewer than two
     images, or no observation)."""
-    items = [item for item in found.items if item.image.name in tracks.names]
+    items = [item for item in found.items if tracks.image_index(item.image.name) is not None]
     if len(items) < 2:
         return None
     jobs = [[items[i] for i in job] for job in job_chunks(len(items), least=4)]
@@ -433,7 +433,7 @@ class _TrackObserver:
 
     def __call__(self, stem: str, image: np.ndarray, ranges: np.ndarray | None):
         name = self.names.get(stem)
-        if name is None or name not in self.tracks.names:
+        if name is None or self.tracks.image_index(name) is None:
             return None
         return _track_sample(stem, name, image, ranges, self.tracks, self.size)
 
