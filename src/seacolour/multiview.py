@@ -515,9 +515,7 @@ class SurfaceObserver:
         dist = np.linalg.norm(x - view.centre, axis=1)
         clean = clean_footprint(ranges, uv, dist, self.tolerance)
         edges = depth_edges(ranges)
-        h, w = ranges.shape
-        col = np.clip(np.floor(uv[:, 0]).astype(np.int64), 0, w - 1)
-        row = np.clip(np.floor(uv[:, 1]).astype(np.int64), 0, h - 1)
+        row, col = _pixel_of(uv, ranges.shape)
         clean &= ~edges[row, col]
         index, uv, x, row, col = index[clean], uv[clean], x[clean], row[clean], col[clean]
         xc = x @ view.rotation.T + view.translation
@@ -552,9 +550,7 @@ class SurfaceObserver:
         candidate normal are known, off depth edges (as the surface points)."""
         obs = self.tracks.in_image(view.name, "fit")
         uv = self.tracks.uv[obs]
-        h, w = ranges.shape
-        col = np.clip(np.floor(uv[:, 0]).astype(np.int64), 0, w - 1)
-        row = np.clip(np.floor(uv[:, 1]).astype(np.int64), 0, h - 1)
+        row, col = _pixel_of(uv, ranges.shape)
         d = sample_bilinear(ranges, uv)  # NaN next to an unknown range
         normals = np.stack([n[row, col] for n in scales], axis=1)
         keep = (d > 0) & ~edges[row, col] & np.isfinite(normals).all(axis=(1, 2))
@@ -567,6 +563,13 @@ class SurfaceObserver:
                             sample_bilinear(image, uv[keep]).astype(np.float32),
                             np.full(n, number, np.int64), np.tile(up, (n, 1)), normals,
                             scoring=np.ones(n, bool))
+
+
+def _pixel_of(uv: np.ndarray, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column of the pixel that holds each of ``uv`` (clamped into ``shape``)."""
+    col = np.clip(np.floor(uv[:, 0]).astype(np.int64), 0, shape[1] - 1)
+    row = np.clip(np.floor(uv[:, 1]).astype(np.int64), 0, shape[0] - 1)
+    return row, col
 
 
 def survey_up(views: Sequence[View]) -> np.ndarray:
@@ -932,6 +935,19 @@ class _ChannelFit:
     ambient_share: float = 0.0  # median share of the ambient term in the light
 
 
+def _strobe_irradiance(light, b: float, log_power: np.ndarray, spec: _Spec,
+                       basis: np.ndarray | None, profile: np.ndarray | None) -> np.ndarray:
+    """``(K, M)`` each strobe's light at each observation: ``P_k β(θ_k) w_k exp(-b r_k)``
+    (``light``: :func:`_geometry`'s ``w``, ``along``, ``r``; the beam from ``basis`` and the
+    log ``profile`` with ``spec.beam``, else ``cos^p``)."""
+    w, along, r = light
+    if spec.beam:
+        beam = np.exp(np.einsum("smj,j->sm", basis, profile)) * (along > 0)
+    else:
+        beam = np.where(along > 0, np.maximum(along, 0.0) ** spec.p, 0.0)
+    return np.exp(log_power)[:, None] * beam * w * np.exp(-b * r)
+
+
 def _solve_channel(prob: _Problem, intensity: np.ndarray,
                    light: tuple[np.ndarray, np.ndarray, np.ndarray], backscatter: float,
                    kappa: float, iterations: int, delta: float = 0.05, spec: _Spec = _Spec(),
@@ -979,11 +995,7 @@ def _solve_channel(prob: _Problem, intensity: np.ndarray,
         strobe_sum = np.zeros(m)
         strobe_r = np.zeros(m)
         if spec.strobes:
-            if spec.beam:
-                beam = np.exp(np.einsum("smj,j->sm", basis, profile)) * (along > 0)
-            else:
-                beam = np.where(along > 0, np.maximum(along, 0.0) ** spec.p, 0.0)
-            e = np.exp(log_power)[:, None] * beam * w * np.exp(-b * r)
+            e = _strobe_irradiance(light, b, log_power, spec, basis, profile)
             strobe_sum = e.sum(axis=0)
             strobe_r = (e * r).sum(axis=0)
         ambient = amb[prob.view] * prob.ambient if spec.ambient else np.zeros(m)
@@ -1327,11 +1339,15 @@ def _calibrate(obs, height, width, rig, fit_rig, grid, smoothness, kappa, fit_ba
         candidate ``k`` (None: ``nc``); NaN without tracks."""
         if scoring is None:
             return float("nan")
-        rows = scoring if k is None or scoring.smoothed is None else scoring.with_normals(k)
-        tracked = _Problem(rows, height, width, (gx, gy), 0.0)
-        return _tracks_index(tracked, tracked.light(rig), fits, back, kappa, spec, views)
+        if k not in tracked:
+            rows = scoring if k is None or scoring.smoothed is None else scoring.with_normals(k)
+            tracked[k] = _Problem(rows, height, width, (gx, gy), 0.0)
+        return _tracks_index(tracked[k], tracked[k].light(rig), fits, back, kappa, spec,
+                             views)
 
-    def searched(k: int | None) -> tuple[_Problem, _Problem, Rig, float]:
+    tracked: dict[int | None, _Problem] = {}  # the tracks' problem per candidate, built once
+
+    def searched(k: int | None) -> tuple[_Problem, _Problem, Rig, dict[str, float]]:
         """The problem with the normals of candidate ``k`` (None: ``nc``), its search
         points, its rig and the views' disagreement: ``{"tracks": log of the tracks'
         inconsistency index, "points": mean log robust scale on the search points}``
@@ -1465,21 +1481,16 @@ def _tracks_index(prob: _Problem, light, fits: list[_ChannelFit], back: np.ndarr
     correction computes them (every view, grazing ones too): the mean within-track
     variance over the total variance, on correspondences the fit did not see. NaN when
     it cannot be scored. ``fitted_views``: the view ids the fits' per-view terms belong to."""
-    w, along, r = light
     # both sorted and unique (np.unique): the fit's index of each scoring view, if it has it
     where = np.clip(np.searchsorted(fitted_views, prob.view_ids), 0, len(fitted_views) - 1)
     known = fitted_views[where] == prob.view_ids
-    basis = _beam_basis(along, BEAM_KNOTS) if spec.strobes and spec.beam else None
+    basis = _beam_basis(light[1], BEAM_KNOTS) if spec.strobes and spec.beam else None
     reflectance = np.empty((len(prob.d), 3))
     for ch, f in enumerate(fits):
         total = np.zeros(len(prob.d))
         if spec.strobes:
-            if spec.beam:
-                beam = np.exp(np.einsum("smj,j->sm", basis, f.profile)) * (along > 0)
-            else:
-                beam = np.where(along > 0, np.maximum(along, 0.0) ** spec.p, 0.0)
-            power = np.exp(f.log_power)[:, None]
-            total += (power * beam * w * np.exp(-f.b * r)).sum(axis=0)
+            total += _strobe_irradiance(light, f.b, f.log_power, spec, basis,
+                                        f.profile).sum(axis=0)
         # views the fit did not see: no gain (their mean), the ambient strengths' median
         gam = np.where(known, 0.0 if f.gamma is None else f.gamma[where], 0.0)
         if spec.ambient:

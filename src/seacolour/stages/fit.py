@@ -692,7 +692,7 @@ def _rig(rig):
 
 def _surface_observer(found: Survey, seed: int, tracks: Tracks | None = None):
     """The sampler of surface points that the multiview calibration's pass uses, and of
-    the tracks' fit part that chooses its normals (:class:`SurfaceObserver`)."""
+    the tracks' fit part that chooses its normals and lighting (:class:`SurfaceObserver`)."""
     if found.sfm is None or found.mesh is None:
         raise SurveyError(f"{found.root}: mode 'multiview' needs the SfM model (sfm/) and a "
                           "mesh (mesh.ply) to match surface points across images")
